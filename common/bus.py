@@ -1,0 +1,626 @@
+"""The async bus adapter: one interface over Zenoh and over an in-memory fake.
+
+Zenoh calls back on its own threads; this adapter decodes there (validation
+is off the event loop) and hands results to the loop through a thread-safe
+slot plus ``loop.call_soon_threadsafe``. Two kinds of subscription, chosen
+explicitly:
+
+* :class:`LatestSubscription` (frames, scores, scans, instruction, e-stop):
+  one slot per concrete key holding the newest message. A slow consumer skips
+  what it missed and never lags; memory stays bounded whatever the rate.
+* :class:`QueuedSubscription` (commands): a small FIFO of ``depth``; on
+  overflow the oldest is dropped and counted.
+
+A payload that fails to decode is counted per key (:attr:`Bus.dropped`),
+logged rate-limited with the key and the reason, and dropped: no subscriber
+callback ever raises.
+
+Late joiners: :meth:`Bus.serve_latest` answers queries on a key with what a
+latest-only subscription holds, and ``subscribe_latest(..., fetch_current=True)``
+queries that on start, so the current instruction (or e-stop) reaches a
+process that started after it was published.
+
+:class:`ZenohBus` is the real thing; :class:`MemoryBus` instances sharing one
+:class:`MemoryNetwork` behave the same inside one process, for tests.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import threading
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any, AsyncIterator, Callable, Generic, Iterable, TypeVar
+
+from common.clock import Clock, SystemClock
+from common.keys import Keys, key_matches
+from common.log import RateLimitedLog
+from common.messages import Message, MessageError
+
+log = logging.getLogger("reflexnav.bus")
+
+T = TypeVar("T")
+Decoder = Callable[[bytes], T]
+#: Decides whether ``new`` replaces ``old`` in a latest-only slot.
+Newer = Callable[[Any, Any], bool]
+
+
+class BusUnavailable(ConnectionError):
+    """The bus could not be reached (no router at the configured endpoints)."""
+
+
+class Traffic(Enum):
+    """How a publisher's messages travel."""
+
+    #: Frames, scores, scans: dropped under congestion, default priority.
+    DATA = "data"
+    #: Velocity, e-stop, instructions: highest priority, sent without batching.
+    CONTROL = "control"
+
+
+@dataclass(frozen=True)
+class Received(Generic[T]):
+    """A decoded message with the concrete key it came on and when it arrived."""
+
+    key: str
+    msg: T
+    received_ns: int
+
+
+def _payload_bytes(msg: Message | bytes) -> bytes:
+    if isinstance(msg, Message):
+        return msg.encode()
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        return bytes(msg)
+    raise TypeError(f"publish a Message or bytes, not {type(msg).__name__}")
+
+
+class _Subscription(Generic[T]):
+    """Shared machinery: decode on the producer's thread, wake the loop once."""
+
+    def __init__(self, bus: Bus, key: str, decoder: Decoder[T]) -> None:
+        self._bus = bus
+        self.key = key
+        self._decoder = decoder
+        self._loop = bus.loop
+        self._lock = threading.Lock()
+        self._event = asyncio.Event()
+        self._wake_pending = False
+        self._closed = False
+        self._undeclare: Callable[[], None] | None = None
+        #: Messages accepted (decoded and valid).
+        self.received = 0
+
+    # -- producer side (any thread) -------------------------------------------------
+    def _on_payload(self, key: str, payload: bytes) -> None:
+        try:
+            msg = self._decoder(payload)
+        except Exception as exc:  # a decoder must never take a callback down
+            self._bus._reject(key, exc)
+            return
+        item = Received(key, msg, self._bus.clock.time_ns())
+        with self._lock:
+            if self._closed or not self._store(item):
+                return
+            self.received += 1
+            if self._wake_pending:
+                return
+            self._wake_pending = True
+        try:
+            self._loop.call_soon_threadsafe(self._wake)
+        except RuntimeError:  # loop already closed during shutdown
+            pass
+
+    def _store(self, item: Received[T]) -> bool:
+        raise NotImplementedError
+
+    def _wake(self) -> None:
+        with self._lock:
+            self._wake_pending = False
+        self._event.set()
+
+    # -- consumer side (event loop) -------------------------------------------------
+    def _pop(self) -> Received[T] | None:
+        raise NotImplementedError
+
+    async def next(self, timeout: float | None = None) -> Received[T]:
+        """The next message; raises TimeoutError after ``timeout`` seconds."""
+        async with asyncio.timeout(timeout):
+            while True:
+                with self._lock:
+                    item = self._pop()
+                if item is not None:
+                    return item
+                if self._closed:
+                    raise EOFError(f"subscription to {self.key} is closed")
+                self._event.clear()
+                await self._event.wait()
+
+    def __aiter__(self) -> AsyncIterator[Received[T]]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[Received[T]]:
+        while True:
+            try:
+                yield await self.next()
+            except EOFError:
+                return
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._event.set()
+        if self._undeclare is not None:
+            self._undeclare()
+
+
+class LatestSubscription(_Subscription[T]):
+    """Keeps only the newest message per concrete key (a wildcard key has several)."""
+
+    def __init__(self, bus: Bus, key: str, decoder: Decoder[T], newer: Newer | None = None) -> None:
+        super().__init__(bus, key, decoder)
+        self._newer = newer
+        self._slots: dict[str, Received[T]] = {}
+        self._unseen: dict[str, None] = {}  # insertion-ordered set
+
+    def _store(self, item: Received[T]) -> bool:
+        old = self._slots.get(item.key)
+        if old is not None and self._newer is not None and not self._newer(old.msg, item.msg):
+            return False
+        self._slots[item.key] = item
+        self._unseen.pop(item.key, None)
+        self._unseen[item.key] = None
+        return True
+
+    def _pop(self) -> Received[T] | None:
+        if not self._unseen:
+            return None
+        key = next(reversed(self._unseen))  # most recently updated first
+        del self._unseen[key]
+        return self._slots[key]
+
+    def latest(self, key: str | None = None) -> Received[T] | None:
+        """The newest message (of ``key``, or of any key), seen or not."""
+        with self._lock:
+            if key is not None:
+                return self._slots.get(key)
+            if not self._slots:
+                return None
+            return max(self._slots.values(), key=lambda r: r.received_ns)
+
+    def all_latest(self) -> list[Received[T]]:
+        """The newest message of every key, seen or not."""
+        with self._lock:
+            return list(self._slots.values())
+
+    def take_unseen(self) -> list[Received[T]]:
+        """Every key's newest message not yet returned, marking them seen."""
+        with self._lock:
+            out = [self._slots[k] for k in self._unseen]
+            self._unseen.clear()
+        return out
+
+    def offer(self, key: str, payload: bytes) -> None:
+        """Feed a payload obtained another way (a query reply) through the same path."""
+        self._on_payload(key, payload)
+
+
+class QueuedSubscription(_Subscription[T]):
+    """A FIFO of at most ``depth`` messages; the oldest is dropped on overflow."""
+
+    def __init__(self, bus: Bus, key: str, decoder: Decoder[T], depth: int) -> None:
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        super().__init__(bus, key, decoder)
+        self._queue: collections.deque[Received[T]] = collections.deque()
+        self._depth = depth
+        #: Messages dropped because the consumer fell ``depth`` behind.
+        self.overflowed = 0
+
+    def _store(self, item: Received[T]) -> bool:
+        if len(self._queue) >= self._depth:
+            self._queue.popleft()
+            self.overflowed += 1
+        self._queue.append(item)
+        return True
+
+    def _pop(self) -> Received[T] | None:
+        return self._queue.popleft() if self._queue else None
+
+
+class Publisher:
+    """Publishes on one key; ``put`` takes a Message (encoded here) or raw bytes."""
+
+    def __init__(self, key: str, put: Callable[[bytes], None], undeclare: Callable[[], None]) -> None:
+        self.key = key
+        self._put = put
+        self._undeclare = undeclare
+        self.sent = 0
+
+    def put(self, msg: Message | bytes) -> None:
+        self._put(_payload_bytes(msg))
+        self.sent += 1
+
+    def close(self) -> None:
+        self._undeclare()
+
+
+class Bus(ABC):
+    """What services use to talk; see the module docstring for the semantics."""
+
+    def __init__(self, clock: Clock | None = None, keys: Keys | None = None) -> None:
+        self.clock: Clock = clock or SystemClock()
+        #: The key names under this bus's robot namespace.
+        self.keys = keys or Keys()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._closables: list[Any] = []
+        self._reject_log = RateLimitedLog(log)
+        self._dropped_lock = threading.Lock()
+        #: Rejected payloads per concrete key.
+        self.dropped: collections.Counter[str] = collections.Counter()
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        if self._loop is None:
+            raise RuntimeError("bus is not open: use 'async with bus:'")
+        return self._loop
+
+    async def __aenter__(self) -> Bus:
+        self._loop = asyncio.get_running_loop()
+        await self._open()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        """Undeclare everything in reverse order, then close the session."""
+        while self._closables:
+            item = self._closables.pop()
+            with contextlib.suppress(Exception):
+                item.close()
+        await self._close()
+
+    def _reject(self, key: str, exc: BaseException) -> None:
+        with self._dropped_lock:
+            self.dropped[key] += 1
+            count = self.dropped[key]
+        reason = str(exc) if isinstance(exc, MessageError) else f"{type(exc).__name__}: {exc}"
+        self._reject_log.warning(key, "dropped invalid payload", key=key, reason=repr(reason[:300]), dropped=count)
+
+    # -- subscriptions ----------------------------------------------------------------
+    def subscribe_latest(
+        self,
+        key: str,
+        decoder: Decoder[T],
+        *,
+        newer: Newer | None = None,
+        fetch_current: bool = False,
+        fetch_timeout_s: float = 1.0,
+    ) -> LatestSubscription[T]:
+        """Latest-only subscription; ``fetch_current`` also asks live holders (see serve_latest)."""
+        sub = LatestSubscription(self, key, decoder, newer)
+        sub._undeclare = self._declare_subscriber(key, sub._on_payload)
+        self._closables.append(sub)
+        if fetch_current:
+            self._spawn(self._fetch_into(sub, fetch_timeout_s))
+        return sub
+
+    def subscribe_queued(self, key: str, decoder: Decoder[T], depth: int = 8) -> QueuedSubscription[T]:
+        sub = QueuedSubscription(self, key, decoder, depth)
+        sub._undeclare = self._declare_subscriber(key, sub._on_payload)
+        self._closables.append(sub)
+        return sub
+
+    def tap(self, key: str, on_payload: Callable[[str, bytes], None]) -> Callable[[], None]:
+        """Raw ``on_payload(key, bytes)`` for every sample of ``key``, on any thread.
+
+        For tools that look at traffic without decoding it (``reflexnav
+        status``); returns the function that undeclares it.
+        """
+        return self._declare_subscriber(key, on_payload)
+
+    async def _fetch_into(self, sub: LatestSubscription[Any], timeout_s: float) -> None:
+        for key, payload in await self.query_raw(sub.key, timeout_s):
+            sub.offer(key, payload)
+
+    def _spawn(self, coro: Any) -> None:
+        task = self.loop.create_task(coro)
+        self._closables.append(_TaskCloser(task))
+
+    # -- publishing -------------------------------------------------------------------
+    def publisher(self, key: str, traffic: Traffic = Traffic.DATA) -> Publisher:
+        pub = self._declare_publisher(key, traffic)
+        self._closables.append(pub)
+        return pub
+
+    def put(self, key: str, msg: Message | bytes, traffic: Traffic = Traffic.DATA) -> None:
+        """One-off publication on any concrete key (e.g. answering under a robot's namespace)."""
+        self._put(key, _payload_bytes(msg), traffic)
+
+    # -- late joiners -----------------------------------------------------------------
+    def serve_latest(self, key: str, sub: LatestSubscription[Any], encode: Callable[[Any], bytes] | None = None) -> None:
+        """Answer queries on ``key`` with the newest message of each key ``sub`` holds."""
+        encode = encode or _payload_bytes
+
+        def provide() -> list[tuple[str, bytes]]:
+            return [(r.key, encode(r.msg)) for r in sub.all_latest()]
+
+        self.serve(key, provide)
+
+    def serve(self, key: str, provide: Callable[[], Iterable[tuple[str, bytes]]]) -> None:
+        """Answer queries on ``key`` with what ``provide`` returns (called on any thread)."""
+        self._closables.append(_Closer(self._declare_queryable(key, provide)))
+
+    async def query(self, key: str, decoder: Decoder[T], timeout_s: float = 1.0) -> list[Received[T]]:
+        """Ask every holder of ``key``; invalid replies are dropped like bad samples."""
+        out = []
+        for rkey, payload in await self.query_raw(key, timeout_s):
+            try:
+                out.append(Received(rkey, decoder(payload), self.clock.time_ns()))
+            except Exception as exc:
+                self._reject(rkey, exc)
+        return out
+
+    # -- liveliness -------------------------------------------------------------------
+    def declare_token(self, key: str) -> None:
+        """Announce presence on ``key`` until the bus closes."""
+        self._closables.append(_Closer(self._declare_token(key)))
+
+    # -- backend hooks ------------------------------------------------------------------
+    @abstractmethod
+    async def _open(self) -> None: ...
+
+    @abstractmethod
+    async def _close(self) -> None: ...
+
+    @abstractmethod
+    def _declare_subscriber(self, key: str, on_payload: Callable[[str, bytes], None]) -> Callable[[], None]: ...
+
+    @abstractmethod
+    def _declare_publisher(self, key: str, traffic: Traffic) -> Publisher: ...
+
+    @abstractmethod
+    def _put(self, key: str, payload: bytes, traffic: Traffic) -> None: ...
+
+    @abstractmethod
+    def _declare_queryable(
+        self, key: str, provide: Callable[[], Iterable[tuple[str, bytes]]]
+    ) -> Callable[[], None]: ...
+
+    @abstractmethod
+    async def query_raw(self, key: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        """Replies to a query on ``key`` as (key, payload) pairs."""
+
+    @abstractmethod
+    def _declare_token(self, key: str) -> Callable[[], None]: ...
+
+    @abstractmethod
+    async def alive(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
+        """Keys of the liveliness tokens currently matching ``pattern``, sorted."""
+
+
+class _Closer:
+    def __init__(self, fn: Callable[[], None]) -> None:
+        self._fn = fn
+
+    def close(self) -> None:
+        self._fn()
+
+
+class _TaskCloser:
+    def __init__(self, task: asyncio.Task[Any]) -> None:
+        self._task = task
+
+    def close(self) -> None:
+        self._task.cancel()
+
+
+# ==================================================================================
+# Zenoh
+# ==================================================================================
+
+
+class ZenohBus(Bus):
+    """The bus over a zenoh session opened from ``config`` (see common.zconfig)."""
+
+    def __init__(
+        self,
+        config: Any,
+        clock: Clock | None = None,
+        keys: Keys | None = None,
+        *,
+        open_retry: bool = False,
+        describe: str = "",
+    ) -> None:
+        super().__init__(clock, keys)
+        self._config = config
+        self._open_retry = open_retry
+        self._describe = describe or "the configured endpoints"
+        self.session: Any = None
+
+    async def _open(self) -> None:
+        """Open the session; with ``open_retry``, wait (with backoff) for the router.
+
+        A zenoh client cannot open while its router is down. Services retry,
+        so they may start in any order; CLI commands fail at once instead,
+        with a :class:`BusUnavailable` that says what was tried.
+        """
+        import zenoh
+
+        delay = 0.25
+        while True:
+            try:
+                # zenoh.open connects over the network: keep it off the loop.
+                self.session = await asyncio.to_thread(zenoh.open, self._config)
+                return
+            except zenoh.ZError as exc:
+                if not self._open_retry:
+                    raise BusUnavailable(
+                        f"cannot reach zenoh at {self._describe} ({exc}); is `reflexnav up` (or a zenoh router) running?"
+                    ) from None
+                log.warning("waiting for zenoh", extra={"fields": {"at": self._describe, "retry_s": delay}})
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, 5.0)
+
+    async def _close(self) -> None:
+        if self.session is not None:
+            session, self.session = self.session, None
+            await asyncio.to_thread(session.close)
+
+    def _declare_subscriber(self, key: str, on_payload: Callable[[str, bytes], None]) -> Callable[[], None]:
+        def callback(sample: Any) -> None:
+            try:
+                on_payload(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # never let an exception reach zenoh's thread
+                log.exception("subscriber callback failed", extra={"fields": {"key": key}})
+
+        sub = self.session.declare_subscriber(key, callback)
+        return sub.undeclare
+
+    def _publisher_options(self, traffic: Traffic) -> dict[str, Any]:
+        import zenoh
+
+        if traffic is Traffic.CONTROL:
+            return {
+                "congestion_control": zenoh.CongestionControl.DROP,
+                "priority": zenoh.Priority.REAL_TIME,
+                "express": True,
+            }
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": zenoh.Priority.DATA}
+
+    def _declare_publisher(self, key: str, traffic: Traffic) -> Publisher:
+        pub = self.session.declare_publisher(key, **self._publisher_options(traffic))
+        return Publisher(key, pub.put, pub.undeclare)
+
+    def _put(self, key: str, payload: bytes, traffic: Traffic) -> None:
+        self.session.put(key, payload, **self._publisher_options(traffic))
+
+    def _declare_queryable(self, key: str, provide: Callable[[], Iterable[tuple[str, bytes]]]) -> Callable[[], None]:
+        import zenoh
+
+        def callback(query: Any) -> None:
+            try:
+                asked = zenoh.KeyExpr(str(query.key_expr))
+                for rkey, payload in provide():
+                    if asked.intersects(zenoh.KeyExpr(rkey)):
+                        query.reply(rkey, payload)
+            except Exception:
+                log.exception("queryable failed", extra={"fields": {"key": key}})
+
+        queryable = self.session.declare_queryable(key, callback)
+        return queryable.undeclare
+
+    async def query_raw(self, key: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        import zenoh
+
+        def run() -> list[tuple[str, bytes]]:
+            out = []
+            replies = self.session.get(
+                key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s
+            )
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+            return out
+
+        return await asyncio.to_thread(run)
+
+    def _declare_token(self, key: str) -> Callable[[], None]:
+        token = self.session.liveliness().declare_token(key)
+        return token.undeclare
+
+    async def alive(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
+        def run() -> list[str]:
+            replies = self.session.liveliness().get(pattern, timeout=timeout_s)
+            return sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
+
+        return await asyncio.to_thread(run)
+
+
+# ==================================================================================
+# In-memory fake
+# ==================================================================================
+
+
+class MemoryNetwork:
+    """What several :class:`MemoryBus` instances share: subscribers, queryables, tokens."""
+
+    def __init__(self) -> None:
+        self.subscribers: list[tuple[str, Callable[[str, bytes], None]]] = []
+        self.queryables: list[tuple[str, Callable[[], Iterable[tuple[str, bytes]]]]] = []
+        self.tokens: collections.Counter[str] = collections.Counter()
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        for pattern, callback in list(self.subscribers):
+            if key_matches(pattern, key) or key_matches(key, pattern):
+                callback(key, payload)
+
+
+class MemoryBus(Bus):
+    """An in-process bus with the same semantics, for tests."""
+
+    def __init__(self, network: MemoryNetwork | None = None, clock: Clock | None = None, keys: Keys | None = None) -> None:
+        super().__init__(clock, keys)
+        self.network = network or MemoryNetwork()
+
+    async def _open(self) -> None:
+        pass
+
+    async def _close(self) -> None:
+        pass
+
+    def _remove(self, table: list[Any], entry: Any) -> Callable[[], None]:
+        def undeclare() -> None:
+            with contextlib.suppress(ValueError):
+                table.remove(entry)
+
+        return undeclare
+
+    def _declare_subscriber(self, key: str, on_payload: Callable[[str, bytes], None]) -> Callable[[], None]:
+        entry = (key, on_payload)
+        self.network.subscribers.append(entry)
+        return self._remove(self.network.subscribers, entry)
+
+    def _declare_publisher(self, key: str, traffic: Traffic) -> Publisher:
+        return Publisher(key, lambda payload: self.network.deliver(key, payload), lambda: None)
+
+    def _put(self, key: str, payload: bytes, traffic: Traffic) -> None:
+        self.network.deliver(key, payload)
+
+    def _declare_queryable(self, key: str, provide: Callable[[], Iterable[tuple[str, bytes]]]) -> Callable[[], None]:
+        entry = (key, provide)
+        self.network.queryables.append(entry)
+        return self._remove(self.network.queryables, entry)
+
+    async def query_raw(self, key: str, timeout_s: float = 1.0) -> list[tuple[str, bytes]]:
+        out = []
+        for pattern, provide in list(self.network.queryables):
+            if key_matches(pattern, key) or key_matches(key, pattern):
+                out.extend((k, p) for k, p in provide() if key_matches(key, k))
+        await asyncio.sleep(0)
+        return out
+
+    def _declare_token(self, key: str) -> Callable[[], None]:
+        self.network.tokens[key] += 1
+        done = False
+
+        def undeclare() -> None:
+            nonlocal done
+            if not done:
+                done = True
+                self.network.tokens[key] -= 1
+                if self.network.tokens[key] <= 0:
+                    del self.network.tokens[key]
+
+        return undeclare
+
+    async def alive(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
+        await asyncio.sleep(0)
+        return sorted(k for k in self.network.tokens if key_matches(pattern, k))

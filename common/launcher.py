@@ -1,0 +1,175 @@
+"""``reflexnav up``: every service as its own process, on one machine.
+
+The launcher holds a zenoh session in router mode on one loopback endpoint
+(default ``tcp/127.0.0.1:7447``): no installed router, no multicast. Each
+service is started as ``python -m services.<name> --connect <endpoint>``,
+its output streamed with a ``name |`` prefix. The launcher also keeps the
+current instruction and e-stop state for late joiners, so a service that
+restarts picks them up even when no other holder is alive.
+
+Ctrl-C (SIGINT) or SIGTERM stops every service (SIGTERM, then SIGKILL after
+``stop_timeout_s``); a service that dies on its own stops the rest, and the
+launcher exits non-zero. Children get SIGTERM from the kernel if the
+launcher itself dies (Linux ``PR_SET_PDEATHSIG``), so none is orphaned.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import logging
+import os
+import shlex
+import signal
+import sys
+from dataclasses import dataclass, field
+
+from common.bus import Bus, ZenohBus
+from common.instruction import CurrentInstruction
+from common.keys import Keys
+from common.estop import LatchedEStop
+from common.service import instance_id
+from common.zconfig import BusOptions, zenoh_config
+
+log = logging.getLogger("launcher")
+
+SERVICES = ("camera", "clip", "detic", "fusion", "base")
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """What ``reflexnav up`` starts and where."""
+
+    listen: str = DEFAULT_LISTEN
+    services: tuple[str, ...] = SERVICES
+    namespace: str = ""
+    #: Extra command-line arguments per service name.
+    extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    stop_timeout_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.services if s not in SERVICES] + [s for s in self.extra_args if s not in SERVICES]
+        if unknown:
+            raise ValueError(f"unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
+
+    def command(self, name: str) -> list[str]:
+        cmd = [sys.executable, "-m", f"services.{name}", "--mode", "client", "--connect", self.listen]
+        if self.namespace:
+            cmd += ["--namespace", self.namespace]
+        return cmd + list(self.extra_args.get(name, ()))
+
+
+def parse_extra_args(items: list[str]) -> dict[str, tuple[str, ...]]:
+    """``["clip=--max-rate-hz 5", ...]`` to ``{"clip": ("--max-rate-hz", "5")}``."""
+    out: dict[str, tuple[str, ...]] = {}
+    for item in items:
+        name, sep, rest = item.partition("=")
+        if not sep:
+            raise ValueError(f"--args {item!r}: expected SERVICE=ARGS, e.g. clip='--max-rate-hz 5'")
+        out[name.strip()] = out.get(name.strip(), ()) + tuple(shlex.split(rest))
+    return out
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+async def _stream(name: str, stream: asyncio.StreamReader) -> None:
+    prefix = f"{name:<7}| ".encode()
+    out = sys.stdout.buffer
+    while line := await stream.readline():
+        out.write(prefix + line if line.endswith(b"\n") else prefix + line + b"\n")
+        out.flush()
+
+
+class Launcher:
+    def __init__(self, plan: LaunchPlan) -> None:
+        self.plan = plan
+        self.children: dict[str, asyncio.subprocess.Process] = {}
+        self._pumps: list[asyncio.Task[None]] = []
+
+    async def _spawn(self, name: str) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = await asyncio.create_subprocess_exec(
+            *self.plan.command(name),
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            env=env,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the children in order
+        )
+        assert proc.stdout is not None
+        self._pumps.append(asyncio.create_task(_stream(name, proc.stdout)))
+        self.children[name] = proc
+        log.info("started", extra={"fields": {"service": name, "pid": proc.pid}})
+
+    async def stop(self) -> None:
+        """SIGTERM every child, SIGKILL what is left after the timeout."""
+        alive = [p for p in self.children.values() if p.returncode is None]
+        for proc in alive:
+            try:
+                proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        if alive:
+            _done, pending = await asyncio.wait(
+                [asyncio.create_task(p.wait()) for p in alive], timeout=self.plan.stop_timeout_s
+            )
+            for proc in alive:
+                if proc.returncode is None:
+                    log.warning("killing", extra={"fields": {"pid": proc.pid}})
+                    proc.kill()
+                    await proc.wait()
+        if self._pumps:
+            await asyncio.wait(self._pumps, timeout=1.0)
+
+    async def run(self, bus: Bus, stop: asyncio.Event) -> int:
+        for name in self.plan.services:
+            await self._spawn(name)
+        if not self.children:
+            log.info("router only: no service started; Ctrl-C to stop")
+        waits = {asyncio.create_task(p.wait()): name for name, p in self.children.items()}
+        stopper = asyncio.create_task(stop.wait())
+        done, _ = await asyncio.wait([stopper, *waits], return_when=asyncio.FIRST_COMPLETED)
+        status = 0
+        for task in done:
+            if task in waits:
+                name = waits[task]
+                log.error(
+                    "service exited unexpectedly, stopping the others",
+                    extra={"fields": {"service": name, "returncode": task.result()}},
+                )
+                status = 1
+        stopper.cancel()
+        await self.stop()
+        return status
+
+
+async def up(plan: LaunchPlan) -> int:
+    """Run the router and the services until Ctrl-C or a service dies."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, stop.set)
+    keys = Keys(plan.namespace)
+    options = BusOptions(mode="router", connect=(), listen=(plan.listen,), multicast_scouting=False)
+    bus = ZenohBus(zenoh_config(options), keys=keys, describe=plan.listen)
+    try:
+        await bus.__aenter__()
+    except Exception as exc:
+        log.error("cannot start the router", extra={"fields": {"listen": plan.listen, "error": exc}})
+        return 2
+    try:
+        # Hold the latched state for late joiners, whoever else is alive.
+        CurrentInstruction(bus)
+        LatchedEStop(bus)
+        bus.declare_token(keys.health("launcher", instance_id()))
+        log.info("router up", extra={"fields": {"listen": plan.listen, "services": ",".join(plan.services)}})
+        return await Launcher(plan).run(bus, stop)
+    finally:
+        await bus.close()

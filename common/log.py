@@ -1,0 +1,91 @@
+"""Structured logging for every service.
+
+One line per event: ``time level service message key=value ...`` (or one JSON
+object per line with ``--log-format json``). Extra context goes in
+``extra={"fields": {...}}``; :class:`RateLimitedLog` keeps a flood of bad input
+from flooding the log.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import threading
+import time
+
+_FMT_TIME = "%H:%M:%S"
+
+
+class _TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        ts = time.strftime(_FMT_TIME, time.localtime(record.created)) + f".{int(record.msecs):03d}"
+        line = f"{ts} {record.levelname:<7} {record.name}: {record.getMessage()}"
+        fields = getattr(record, "fields", None)
+        if fields:
+            line += " " + " ".join(f"{k}={v}" for k, v in fields.items())
+        if record.exc_info:
+            line += "\n" + self.formatException(record.exc_info)
+        return line
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        obj = {
+            "t": round(record.created, 3),
+            "level": record.levelname,
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        obj.update(getattr(record, "fields", None) or {})
+        if record.exc_info:
+            obj["exc"] = self.formatException(record.exc_info)
+        return json.dumps(obj, default=str)
+
+
+def setup_logging(level: str = "INFO", fmt: str = "text") -> None:
+    """Configure the root logger once, at a process's edge (``__main__``)."""
+    if fmt not in ("text", "json"):
+        raise ValueError(f"log format must be 'text' or 'json', got {fmt!r}")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_JsonFormatter() if fmt == "json" else _TextFormatter())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+
+
+class RateLimitedLog:
+    """Log a recurring problem at most once per ``interval_s`` per topic.
+
+    The first occurrence is logged at once; later ones within the interval are
+    counted and the count is reported with the next line. Thread-safe: zenoh
+    callbacks call it from zenoh's threads.
+    """
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
+        self._logger = logger
+        self._interval_s = interval_s
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, topic: str, message: str, **fields: object) -> bool:
+        return self.log(logging.WARNING, topic, message, **fields)
+
+    def info(self, topic: str, message: str, **fields: object) -> bool:
+        return self.log(logging.INFO, topic, message, **fields)
+
+    def log(self, level: int, topic: str, message: str, **fields: object) -> bool:
+        """Log ``message`` unless ``topic`` was logged recently; True if logged."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(topic)
+            if last is not None and now - last < self._interval_s:
+                self._suppressed[topic] = self._suppressed.get(topic, 0) + 1
+                return False
+            self._last[topic] = now
+            suppressed = self._suppressed.pop(topic, 0)
+        if suppressed:
+            fields["suppressed"] = suppressed
+        self._logger.log(level, message, extra={"fields": fields})
+        return True

@@ -1,0 +1,448 @@
+"""Typed messages of the reflexnav bus, encoded as msgpack maps.
+
+Every message is a frozen dataclass that validates itself on construction, so
+an instance is valid whether code built it or :meth:`Message.decode` read it
+off the wire. Each map carries the schema version ``v``; unknown extra fields
+are ignored (a newer producer may add some), missing or malformed ones are a
+:class:`MessageError` naming the field. Decoding never raises anything else.
+
+Units live in field names (REP-103, SI): ``_m``, ``_mps``, ``_radps``,
+``_rad``, ``_ns``, ``_ms``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar, Self
+
+import msgpack
+import numpy as np
+
+from common import keys as _keys
+
+SCHEMA_VERSION = 1
+
+MAX_STAMP_NS = 2**63 - 1
+MAX_SEQ = 2**63 - 1
+MAX_SIDE_PX = 16384
+MAX_PIXELS = 40_000_000  # 40 MP: larger than any band or fisheye frame we produce
+MAX_PAYLOAD_BYTES = MAX_PIXELS * 3 + 4096
+MAX_SECTORS = 256
+MAX_DETECTIONS = 4096
+MAX_SCAN_RAYS = 16384
+MAX_TEXT_CHARS = 4096
+MAX_LABEL_CHARS = 256
+MAX_SENTENCE_CHARS = 8192
+
+ENCODINGS = ("jpeg", "rgb8")
+REASONS = ("track", "blocked", "stale", "idle", "estop")
+#: Fusion modes (paper: ALL, CLIP, Detic); "" in an Instruction means "the fusion default".
+MODES = ("all", "clip", "detic")
+
+
+class MessageError(ValueError):
+    """A payload or field that does not satisfy the message contract."""
+
+
+Check = Callable[[str, Any], Any]
+
+
+def _fail(name: str, why: str) -> MessageError:
+    return MessageError(f"{name}: {why}")
+
+
+def _int_check(lo: int, hi: int) -> Check:
+    def check(name: str, x: Any) -> int:
+        if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+            raise _fail(name, f"expected an integer, got {type(x).__name__}")
+        x = int(x)
+        if not lo <= x <= hi:
+            raise _fail(name, f"{x} outside [{lo}, {hi}]")
+        return x
+
+    return check
+
+
+def _float_value(name: str, x: Any, lo: float, hi: float, allow_inf: bool = False) -> float:
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
+        raise _fail(name, f"expected a number, got {type(x).__name__}")
+    x = float(x)
+    if math.isnan(x) or (math.isinf(x) and not (allow_inf and x > 0)):
+        raise _fail(name, f"not finite ({x})")
+    if not math.isinf(x) and not lo <= x <= hi:
+        raise _fail(name, f"{x} outside [{lo}, {hi}]")
+    return x
+
+
+def _float_check(lo: float = -1e12, hi: float = 1e12) -> Check:
+    return lambda name, x: _float_value(name, x, lo, hi)
+
+
+def _str_value(name: str, x: Any, max_len: int, choices: tuple[str, ...] | None) -> str:
+    if not isinstance(x, str):
+        raise _fail(name, f"expected a string, got {type(x).__name__}")
+    if len(x) > max_len:
+        raise _fail(name, f"{len(x)} characters, at most {max_len}")
+    if choices is not None and x not in choices:
+        raise _fail(name, f"{x!r} not one of {choices}")
+    return x
+
+
+def _str_check(max_len: int, choices: tuple[str, ...] | None = None) -> Check:
+    return lambda name, x: _str_value(name, x, max_len, choices)
+
+
+def _bool_check(name: str, x: Any) -> bool:
+    if not isinstance(x, (bool, np.bool_)):
+        raise _fail(name, f"expected a boolean, got {type(x).__name__}")
+    return bool(x)
+
+
+def _bytes_check(max_len: int) -> Check:
+    def check(name: str, x: Any) -> bytes:
+        if isinstance(x, (bytearray, memoryview)):
+            x = bytes(x)
+        if not isinstance(x, bytes):
+            raise _fail(name, f"expected bytes, got {type(x).__name__}")
+        if len(x) > max_len:
+            raise _fail(name, f"{len(x)} bytes, at most {max_len}")
+        return x
+
+    return check
+
+
+def _seq(name: str, x: Any, max_len: int) -> tuple | np.ndarray:
+    if isinstance(x, np.ndarray):
+        if x.ndim != 1:
+            raise _fail(name, f"expected a 1-D sequence, got shape {x.shape}")
+    elif not isinstance(x, (list, tuple)):
+        raise _fail(name, f"expected a sequence, got {type(x).__name__}")
+    if len(x) > max_len:
+        raise _fail(name, f"{len(x)} items, at most {max_len}")
+    return x
+
+
+def _floats_check(max_len: int, lo: float = -1e12, hi: float = 1e12, allow_inf: bool = False) -> Check:
+    def check(name: str, x: Any) -> tuple[float, ...]:
+        x = _seq(name, x, max_len)
+        if isinstance(x, np.ndarray) and x.dtype.kind in "fiu":
+            arr = x.astype(np.float64)
+            ok = (arr >= lo) & (arr <= hi)
+            if allow_inf:
+                ok |= np.isposinf(arr)
+            if not ok.all():
+                i = int(np.flatnonzero(~ok)[0])
+                raise _fail(f"{name}[{i}]", f"invalid value {arr[i]} (finite in [{lo}, {hi}] required)")
+            return tuple(arr.tolist())
+        return tuple(_float_value(f"{name}[{i}]", v, lo, hi, allow_inf) for i, v in enumerate(x))
+
+    return check
+
+
+def _strs_check(max_len: int, item_len: int) -> Check:
+    def check(name: str, x: Any) -> tuple[str, ...]:
+        x = _seq(name, x, max_len)
+        return tuple(_str_value(f"{name}[{i}]", v, item_len, None) for i, v in enumerate(x))
+
+    return check
+
+
+def _boxes_check(name: str, x: Any) -> tuple[tuple[float, float, float, float], ...]:
+    if isinstance(x, np.ndarray):
+        x = x.tolist()
+    x = _seq(name, x, MAX_DETECTIONS)
+    out = []
+    for i, box in enumerate(x):
+        box = _seq(f"{name}[{i}]", box, 4)
+        if len(box) != 4:
+            raise _fail(f"{name}[{i}]", f"a box is 4 numbers (x0, y0, x1, y1), got {len(box)}")
+        x0, y0, x1, y1 = (_float_value(f"{name}[{i}]", v, -1e6, 1e6) for v in box)
+        if x1 < x0 or y1 < y0:
+            raise _fail(f"{name}[{i}]", f"corners out of order ({x0}, {y0}, {x1}, {y1})")
+        out.append((x0, y0, x1, y1))
+    return tuple(out)
+
+
+def _field(check: Check, default: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field validated (and normalised) by ``check`` on construction."""
+    return field(default=default, metadata={"check": check})
+
+
+STAMP = _int_check(0, MAX_STAMP_NS)
+SEQ = _int_check(0, MAX_SEQ)
+
+
+class Message:
+    """Base of every bus message: validation, msgpack encode and decode."""
+
+    #: Schema version written as ``v`` and required on decode.
+    VERSION: ClassVar[int] = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            object.__setattr__(self, f.name, f.metadata["check"](f.name, getattr(self, f.name)))
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field rules; subclasses override."""
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"v": self.VERSION}
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            out[f.name] = getattr(self, f.name)
+        return out
+
+    def encode(self) -> bytes:
+        return msgpack.packb(self.to_dict(), use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        """Parse and validate ``payload``; raises only :class:`MessageError`."""
+        name = cls.__name__
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise MessageError(f"{name}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        try:
+            obj = msgpack.unpackb(
+                payload,
+                raw=False,
+                use_list=False,
+                strict_map_key=True,
+                max_bin_len=MAX_PAYLOAD_BYTES,
+                max_str_len=MAX_SENTENCE_CHARS * 4 * MAX_SECTORS,
+                max_array_len=max(MAX_SCAN_RAYS, MAX_DETECTIONS),
+                max_map_len=64,
+                max_ext_len=0,
+            )
+        except Exception as exc:  # msgpack raises a zoo of types; all mean "not our message"
+            raise MessageError(f"{name}: not a msgpack map ({type(exc).__name__}: {exc})") from None
+        if not isinstance(obj, dict):
+            raise MessageError(f"{name}: expected a msgpack map, got {type(obj).__name__}")
+        version = obj.get("v")
+        if version != cls.VERSION:
+            raise MessageError(f"{name}: schema version v={version!r}, expected {cls.VERSION}")
+        kwargs = {}
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            if f.name in obj:
+                kwargs[f.name] = obj[f.name]
+            elif f.default is dataclasses.MISSING:
+                raise MessageError(f"{name}: missing field {f.name!r}")
+        try:
+            return cls(**kwargs)
+        except MessageError as exc:
+            raise MessageError(f"{name}.{exc}") from None
+        except Exception as exc:  # defensive: a validator bug must not escape as another type
+            raise MessageError(f"{name}: invalid ({type(exc).__name__}: {exc})") from None
+
+
+@dataclass(frozen=True)
+class Frame(Message):
+    """One equirectangular band (or a raw fisheye frame on ``frames/fisheye``).
+
+    ``data`` is ``height*width*3`` RGB bytes (row-major) for ``rgb8``, or a JPEG
+    file for ``jpeg``.
+    """
+
+    seq: int = _field(SEQ)
+    stamp_ns: int = _field(STAMP)
+    width: int = _field(_int_check(1, MAX_SIDE_PX))
+    height: int = _field(_int_check(1, MAX_SIDE_PX))
+    encoding: str = _field(_str_check(16, ENCODINGS))
+    data: bytes = _field(_bytes_check(MAX_PAYLOAD_BYTES))
+    source: str = _field(_str_check(256), "")
+
+    def _check(self) -> None:
+        pixels = self.width * self.height
+        if pixels > MAX_PIXELS:
+            raise MessageError(f"width x height: {self.width}x{self.height} exceeds {MAX_PIXELS} pixels")
+        if self.encoding == "rgb8" and len(self.data) != pixels * 3:
+            raise MessageError(f"data: rgb8 {self.width}x{self.height} needs {pixels * 3} bytes, got {len(self.data)}")
+        if self.encoding == "jpeg" and not self.data.startswith(b"\xff\xd8"):
+            raise MessageError("data: not a JPEG stream (no SOI marker)")
+
+    @classmethod
+    def from_image(
+        cls,
+        image: np.ndarray,
+        *,
+        seq: int,
+        stamp_ns: int,
+        encoding: str = "rgb8",
+        jpeg_quality: int = 90,
+        source: str = "",
+    ) -> Frame:
+        """Wrap an HxWx3 uint8 RGB array, JPEG-encoding it if asked."""
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise MessageError(f"image: expected HxWx3 uint8 RGB, got {image.shape} {image.dtype}")
+        height, width = image.shape[:2]
+        if encoding == "jpeg":
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            if not ok:
+                raise MessageError("image: JPEG encoding failed")
+            data = buf.tobytes()
+        else:
+            data = np.ascontiguousarray(image).tobytes()
+        return cls(seq=seq, stamp_ns=stamp_ns, width=width, height=height, encoding=encoding, data=data, source=source)
+
+    def image(self) -> np.ndarray:
+        """The frame as an HxWx3 uint8 RGB array (read-only for rgb8)."""
+        if self.encoding == "rgb8":
+            return np.frombuffer(self.data, dtype=np.uint8).reshape(self.height, self.width, 3)
+        import cv2
+
+        bgr = cv2.imdecode(np.frombuffer(self.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise MessageError("data: JPEG stream does not decode")
+        if bgr.shape[:2] != (self.height, self.width):
+            raise MessageError(f"data: JPEG is {bgr.shape[1]}x{bgr.shape[0]}, header says {self.width}x{self.height}")
+        return bgr[:, :, ::-1]
+
+
+@dataclass(frozen=True)
+class Instruction(Message):
+    """The operator's instruction; ``text == ""`` means stop.
+
+    ``mode`` optionally overrides the fusion mode for this instruction
+    (``all``/``clip``/``detic``; ``""`` keeps fusion's configured mode).
+    """
+
+    id: int = _field(SEQ)
+    text: str = _field(_str_check(MAX_TEXT_CHARS))
+    stamp_ns: int = _field(STAMP)
+    mode: str = _field(_str_check(8, ("",) + MODES), "")
+
+    @property
+    def is_stop(self) -> bool:
+        return not self.text.strip()
+
+
+@dataclass(frozen=True)
+class Scores(Message):
+    """Per-sector scores of one frame by one scorer (``scores/clip``, ``scores/detic``)."""
+
+    model: str = _field(_str_check(256))
+    frame_seq: int = _field(SEQ)
+    frame_stamp_ns: int = _field(STAMP)
+    stamp_ns: int = _field(STAMP)
+    instruction_id: int = _field(SEQ)
+    sector_yaw_rad: tuple[float, ...] = _field(_floats_check(MAX_SECTORS, -math.pi - 1e-6, math.pi + 1e-6))
+    similarity: tuple[float, ...] = _field(_floats_check(MAX_SECTORS, -1.0 - 1e-3, 1.0 + 1e-3))
+    normalized: tuple[float, ...] = _field(_floats_check(MAX_SECTORS, 0.0, 1.0 + 1e-6))
+    sentences: tuple[str, ...] = _field(_strs_check(MAX_SECTORS, MAX_SENTENCE_CHARS), ())
+    compute_ms: float = _field(_float_check(0.0, 1e7), 0.0)
+
+    @property
+    def n(self) -> int:
+        return len(self.sector_yaw_rad)
+
+    def _check(self) -> None:
+        n = self.n
+        if n < 1:
+            raise MessageError("sector_yaw_rad: at least one sector")
+        for name in ("similarity", "normalized"):
+            if len(getattr(self, name)) != n:
+                raise MessageError(f"{name}: {len(getattr(self, name))} values for {n} sectors")
+        if self.sentences and len(self.sentences) != n:
+            raise MessageError(f"sentences: {len(self.sentences)} values for {n} sectors")
+
+
+@dataclass(frozen=True)
+class Detections(Message):
+    """Detector output on the whole band, boxes in band pixel coordinates."""
+
+    frame_seq: int = _field(SEQ)
+    stamp_ns: int = _field(STAMP)
+    labels: tuple[str, ...] = _field(_strs_check(MAX_DETECTIONS, MAX_LABEL_CHARS))
+    boxes_xyxy: tuple[tuple[float, float, float, float], ...] = _field(_boxes_check)
+    scores: tuple[float, ...] = _field(_floats_check(MAX_DETECTIONS, 0.0, 1.0))
+
+    def _check(self) -> None:
+        if not len(self.labels) == len(self.boxes_xyxy) == len(self.scores):
+            raise MessageError(
+                f"labels/boxes_xyxy/scores: lengths {len(self.labels)}/{len(self.boxes_xyxy)}/{len(self.scores)} differ"
+            )
+
+
+@dataclass(frozen=True)
+class Velocity(Message):
+    """A base command from fusion; ``reason`` says why it is what it is."""
+
+    stamp_ns: int = _field(STAMP)
+    linear_x_mps: float = _field(_float_check(-20.0, 20.0))
+    linear_y_mps: float = _field(_float_check(-20.0, 20.0))
+    angular_z_radps: float = _field(_float_check(-50.0, 50.0))
+    heading_rad: float = _field(_float_check(-math.pi - 1e-6, math.pi + 1e-6), 0.0)
+    mode: str = _field(_str_check(64), "")
+    reason: str = _field(_str_check(16, REASONS), "idle")
+    frame_seq: int = _field(SEQ, 0)
+
+    @property
+    def is_zero(self) -> bool:
+        return self.linear_x_mps == 0.0 and self.linear_y_mps == 0.0 and self.angular_z_radps == 0.0
+
+
+@dataclass(frozen=True)
+class Scan(Message):
+    """A planar laser scan (ROS LaserScan), sensor pose in the base frame.
+
+    ``ranges_m`` holds metres, or ``inf`` for no return; readings outside
+    ``[range_min_m, range_max_m]`` are invalid and ignored by consumers.
+    """
+
+    stamp_ns: int = _field(STAMP)
+    angle_min_rad: float = _field(_float_check(-2 * math.pi, 2 * math.pi))
+    angle_increment_rad: float = _field(_float_check(-math.pi, math.pi))
+    range_min_m: float = _field(_float_check(0.0, 1e4))
+    range_max_m: float = _field(_float_check(0.0, 1e4))
+    ranges_m: tuple[float, ...] = _field(_floats_check(MAX_SCAN_RAYS, 0.0, 1e5, allow_inf=True))
+    sensor_x_m: float = _field(_float_check(-100.0, 100.0), 0.0)
+    sensor_y_m: float = _field(_float_check(-100.0, 100.0), 0.0)
+    sensor_yaw_rad: float = _field(_float_check(-2 * math.pi, 2 * math.pi), 0.0)
+
+    def _check(self) -> None:
+        if self.range_max_m < self.range_min_m:
+            raise MessageError(f"range_max_m: {self.range_max_m} below range_min_m {self.range_min_m}")
+        if len(self.ranges_m) > 1 and self.angle_increment_rad == 0.0:
+            raise MessageError("angle_increment_rad: zero with more than one ray")
+        span = abs(self.angle_increment_rad) * max(len(self.ranges_m) - 1, 0)
+        if span > 2 * math.pi + 1e-3:
+            raise MessageError(f"angle_increment_rad: {len(self.ranges_m)} rays span {span:.3f} rad, more than a turn")
+
+
+@dataclass(frozen=True)
+class Odom(Message):
+    """Planar odometry of the base in its odom frame."""
+
+    stamp_ns: int = _field(STAMP)
+    x_m: float = _field(_float_check())
+    y_m: float = _field(_float_check())
+    yaw_rad: float = _field(_float_check(-2 * math.pi, 2 * math.pi))
+    linear_mps: float = _field(_float_check(-100.0, 100.0), 0.0)
+    angular_radps: float = _field(_float_check(-100.0, 100.0), 0.0)
+
+
+@dataclass(frozen=True)
+class EStop(Message):
+    """Emergency stop: latched while ``engaged`` until a release (``engaged=False``)."""
+
+    stamp_ns: int = _field(STAMP)
+    engaged: bool = _field(_bool_check)
+    reason: str = _field(_str_check(MAX_LABEL_CHARS), "")
+
+
+#: The message type of every data key (without namespace).
+MESSAGE_FOR_KEY: dict[str, type[Message]] = {
+    _keys.FRAMES_EQUIRECT: Frame,
+    _keys.FRAMES_FISHEYE: Frame,
+    _keys.SCORES_CLIP: Scores,
+    _keys.SCORES_DETIC: Scores,
+    _keys.DETECTIONS_DETIC: Detections,
+    _keys.CMD_INSTRUCTION: Instruction,
+    _keys.CMD_VELOCITY: Velocity,
+    _keys.CMD_ESTOP: EStop,
+    _keys.SENSORS_SCAN: Scan,
+    _keys.STATE_ODOM: Odom,
+}

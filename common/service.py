@@ -1,0 +1,134 @@
+"""The skeleton every service shares: parse, configure, open the bus, run, stop.
+
+A service module provides ``Settings`` (a :class:`common.settings.Settings`)
+and ``async def main(settings, bus)``; its ``__main__.py`` calls
+:func:`run_service`. This module owns what is the same everywhere:
+
+* the flags (bus flags, the service's settings, ``--log-level``,
+  ``--log-format``) and their environment variables;
+* the zenoh session (a client of ``reflexnav up``'s router unless told
+  otherwise), retried until the router is there;
+* the liveliness token ``health/<service>/<instance>`` while running;
+* shutdown on SIGINT/SIGTERM: ``main`` is cancelled (its ``finally`` blocks
+  run, e.g. the base commanding zero), the session is closed, and if that
+  takes longer than ``shutdown_timeout_s`` the process exits anyway, so it
+  never hangs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import re
+import signal
+import socket
+import sys
+import threading
+from typing import Any, Awaitable, Callable, Sequence
+
+from common.bus import Bus, ZenohBus
+from common.keys import Keys
+from common.log import setup_logging
+from common.settings import Settings, SettingsError
+from common.zconfig import BusOptions, add_bus_arguments, bus_options_from_args, zenoh_config
+
+log = logging.getLogger("reflexnav.service")
+
+Main = Callable[[Any, Bus], Awaitable[None]]
+SHUTDOWN_TIMEOUT_S = 5.0
+
+
+def instance_id() -> str:
+    """A token-safe id for this process: host and pid."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def build_parser(name: str, settings_cls: type[Settings], description: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=f"python -m services.{name}",
+        description=description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    settings_cls.add_arguments(parser, f"{name} settings (env REFLEXNAV_{name.upper()}_<NAME>)")
+    add_bus_arguments(parser)
+    g = parser.add_argument_group("logging")
+    g.add_argument("--log-level", default=os.environ.get("REFLEXNAV_LOG_LEVEL", "INFO"))
+    g.add_argument("--log-format", choices=("text", "json"), default=os.environ.get("REFLEXNAV_LOG_FORMAT", "text"))
+    return parser
+
+
+def run_service(
+    name: str,
+    settings_cls: type[Settings],
+    main: Main,
+    argv: Sequence[str] | None = None,
+    description: str | None = None,
+) -> int:
+    """Entry point of ``python -m services.<name>``; returns the exit status."""
+    parser = build_parser(name, settings_cls, description)
+    args = parser.parse_args(argv)
+    try:
+        settings = settings_cls.from_args(args, env_prefix=f"REFLEXNAV_{name.upper()}_")
+        bus_options = bus_options_from_args(args)
+    except (SettingsError, ValueError) as exc:
+        parser.error(str(exc))
+    setup_logging(args.log_level, args.log_format)
+    return _run(serve(name, settings, main, bus_options))
+
+
+def _run(coro: Awaitable[int]) -> int:
+    try:
+        import uvloop
+    except ImportError:  # optional speed-up; asyncio's loop works the same
+        return asyncio.run(coro)  # type: ignore[arg-type]
+    return uvloop.run(coro)  # type: ignore[arg-type]
+
+
+async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptions) -> int:
+    """Run ``main`` on a zenoh bus until it returns or a signal arrives."""
+    slog = logging.getLogger(name)
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    assert task is not None
+    stopping = threading.Event()
+
+    def on_signal(signum: int) -> None:
+        if stopping.is_set():  # second signal: the user means it
+            os._exit(128 + signum)
+        stopping.set()
+        slog.info("stopping", extra={"fields": {"signal": signal.Signals(signum).name}})
+        # Never hang at exit: whatever blocks shutdown, leave after the timeout.
+        timer = threading.Timer(SHUTDOWN_TIMEOUT_S, lambda: os._exit(3))
+        timer.daemon = True
+        timer.start()
+        task.cancel()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, on_signal, signum)
+
+    keys = Keys(bus_options.namespace)
+    where = ", ".join(bus_options.connect + bus_options.listen) or "scouting"
+    bus = ZenohBus(zenoh_config(bus_options), keys=keys, open_retry=True, describe=where)
+    try:
+        async with bus:
+            bus.declare_token(keys.health(name, instance_id()))
+            slog.info("started", extra={"fields": {"mode": bus_options.mode, "bus": where, "ns": keys.namespace or "-"}})
+            await main(settings, bus)
+            slog.info("finished")
+            return 0
+    except asyncio.CancelledError:
+        if stopping.is_set():
+            slog.info("stopped")
+            return 0
+        raise
+    except Exception:
+        slog.exception("crashed")
+        return 1
+
+
+def service_main(name: str, settings_cls: type[Settings], main: Main, doc: str | None) -> None:
+    """What a service's ``__main__.py`` calls."""
+    sys.exit(run_service(name, settings_cls, main, description=doc))

@@ -1,0 +1,1 @@
+"""Base bridge service: relays ``cmd/velocity`` to the robot's base."""

@@ -1,0 +1,1 @@
+"""CLIP scorer service: scores every sector of the band against the instruction."""

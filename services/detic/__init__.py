@@ -1,0 +1,1 @@
+"""Detic scorer service: scores every sector of the band against the instruction."""

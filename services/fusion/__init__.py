@@ -1,0 +1,1 @@
+"""Fusion service: the 10 Hz reflex loop from scores to ``cmd/velocity``."""

@@ -1,0 +1,152 @@
+"""Shared test helpers: free loopback ports, buses, service subprocesses."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import AsyncIterator, Awaitable, Callable, Sequence
+
+from common.bus import MemoryBus, MemoryNetwork, ZenohBus
+from common.keys import Keys
+from common.zconfig import BusOptions, loopback_options, zenoh_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def zenoh_bus(options: BusOptions, namespace: str = "", **kw) -> ZenohBus:
+    return ZenohBus(zenoh_config(options), keys=Keys(namespace), describe=str(options.connect or options.listen), **kw)
+
+
+def router_bus(port: int, namespace: str = "") -> ZenohBus:
+    """A router session listening on loopback ``port``, as ``reflexnav up`` holds."""
+    return zenoh_bus(loopback_options(port, mode="router", listen=True), namespace)
+
+
+def client_bus(port: int, namespace: str = "") -> ZenohBus:
+    return zenoh_bus(BusOptions(mode="client", connect=(endpoint(port),)), namespace)
+
+
+@contextlib.asynccontextmanager
+async def memory_pair(namespace: str = "") -> AsyncIterator[tuple[MemoryBus, MemoryBus]]:
+    net = MemoryNetwork()
+    async with MemoryBus(net, keys=Keys(namespace)) as a, MemoryBus(net, keys=Keys(namespace)) as b:
+        yield a, b
+
+
+@contextlib.asynccontextmanager
+async def zenoh_peer_pair(namespace: str = "") -> AsyncIterator[tuple[ZenohBus, ZenohBus]]:
+    """Two real zenoh peers on loopback, multicast scouting off, b connected to a."""
+    port = free_port()
+    a = zenoh_bus(loopback_options(port, mode="peer", listen=True), namespace)
+    b = zenoh_bus(loopback_options(0, mode="peer", connect_ports=(port,)), namespace)
+    async with a, b:
+        await wait_for(lambda: bool(list(a.session.info.peers_zid())), 10.0, "peers connected")
+        yield a, b
+
+
+async def wait_for(predicate: Callable[[], bool], timeout: float, what: str, interval: float = 0.02) -> None:
+    """Poll ``predicate`` until true; fail the test with ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for: {what}")
+        await asyncio.sleep(interval)
+
+
+async def put_until(put: Callable[[], None], received: Callable[[], Awaitable[object]], timeout: float = 10.0):
+    """Publish repeatedly until ``received()`` returns; zenoh routes declarations asynchronously."""
+    deadline = time.monotonic() + timeout
+    while True:
+        put()
+        try:
+            return await asyncio.wait_for(received(), 0.1)
+        except (TimeoutError, asyncio.TimeoutError):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"nothing received within {timeout} s") from None
+
+
+class Proc:
+    """A subprocess (a service or ``reflexnav up``) that is always reaped."""
+
+    def __init__(self, args: Sequence[str], env: dict[str, str] | None = None) -> None:
+        full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        self.args = list(args)
+        self.popen = subprocess.Popen(
+            self.args,
+            cwd=REPO,
+            env=full_env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        self._out: list[bytes] = []
+
+    @classmethod
+    def service(cls, name: str, port: int, *extra: str, env: dict[str, str] | None = None) -> Proc:
+        return cls([sys.executable, "-m", f"services.{name}", "--connect", endpoint(port), *extra], env)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def signal(self, signum: int = signal.SIGTERM) -> None:
+        if self.alive():
+            self.popen.send_signal(signum)
+
+    def wait(self, timeout: float) -> int:
+        return self.popen.wait(timeout)
+
+    def output(self) -> str:
+        """Everything printed so far (only once the process has ended)."""
+        if self.popen.stdout is not None and not self.alive():
+            self._out.append(self.popen.stdout.read())
+            self.popen.stdout.close()
+            self.popen.stdout = None
+        return b"".join(self._out).decode(errors="replace")
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self.alive():
+            self.signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+        self.output()
+
+
+def processes_with(marker: str) -> list[int]:
+    """Pids of live processes whose command line contains ``marker``."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (entry / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if marker in cmdline and state != "Z":
+            pids.append(int(entry.name))
+    return pids

@@ -1,0 +1,134 @@
+"""Whole system as subprocesses: ``reflexnav up``, ``say``, ``status``, garbage on every key."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+
+from common import keys
+from common.messages import MESSAGE_FOR_KEY, Velocity
+from tests.helpers import Proc, client_bus, endpoint, free_port, processes_with, wait_for
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+SERVICES = ["base", "camera", "clip", "detic", "fusion"]
+
+
+def reflexnav(*args: str) -> list[str]:
+    return [sys.executable, "-m", "common.cli", *args]
+
+
+@pytest.fixture
+def system():
+    port = free_port()
+    proc = Proc(reflexnav("up", "--listen", endpoint(port)))
+    yield proc, port
+    proc.stop()
+    for pid in processes_with(endpoint(port)):
+        os.kill(pid, signal.SIGKILL)
+
+
+async def live_services(port: int) -> list[str]:
+    async with client_bus(port) as bus:
+        tokens = await bus.alive("health/**")
+    return sorted(t.split("/")[1] for t in tokens)
+
+
+async def wait_all_live(port: int, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            live = await live_services(port)
+        except ConnectionError:
+            live = []
+        if set(SERVICES) <= set(live):
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"services live after {timeout} s: {live}")
+        await asyncio.sleep(0.2)
+
+
+async def test_up_starts_everything_and_ctrl_c_stops_all(system):
+    proc, port = system
+    await wait_all_live(port)
+    marker = endpoint(port)
+    children = processes_with(f"--connect {marker}")
+    assert len(children) == len(SERVICES)
+    t0 = time.monotonic()
+    proc.signal(signal.SIGINT)
+    assert proc.wait(timeout=5.0) == 0
+    assert time.monotonic() - t0 < 5.0
+    await wait_for(lambda: not processes_with(marker), 2.0, "no orphan process")
+    out = proc.output()
+    for name in SERVICES:
+        assert f"{name:<7}| " in out  # each service's log, prefixed
+
+
+async def test_a_dying_service_stops_the_launcher_with_an_error(system):
+    proc, port = system
+    await wait_all_live(port)
+    victim = [p for p in processes_with(f"--connect {endpoint(port)}") if b"services.detic" in open(f"/proc/{p}/cmdline", "rb").read()]
+    os.kill(victim[0], signal.SIGKILL)
+    assert proc.wait(timeout=10.0) == 1
+    await wait_for(lambda: not processes_with(endpoint(port)), 5.0, "the other services stopped")
+
+
+async def test_say_is_confirmed_and_status_lists_services(system):
+    _, port = system
+    await wait_all_live(port)
+    ep = endpoint(port)
+    said = subprocess.run(reflexnav("say", "--connect", ep, "Go", "to", "the", "kitchen"), capture_output=True, text=True, timeout=30)
+    assert said.returncode == 0, said.stderr
+    assert "'Go to the kitchen'" in said.stdout and "held by" in said.stdout
+    status = subprocess.run(reflexnav("status", "--connect", ep, "--duration-s", "1"), capture_output=True, text=True, timeout=30)
+    assert status.returncode == 0, status.stderr
+    for name in SERVICES + ["launcher"]:
+        assert f"\n  {name}" in status.stdout
+    assert "frames/equirect" in status.stdout and "cmd/velocity" in status.stdout
+
+
+def test_cli_without_router_fails_clearly():
+    port = free_port()
+    said = subprocess.run(reflexnav("say", "--connect", endpoint(port), "hello"), capture_output=True, text=True, timeout=30)
+    assert said.returncode == 2
+    assert "cannot reach zenoh" in said.stderr and "reflexnav up" in said.stderr
+
+
+def garbage_for(name: str) -> list[bytes]:
+    """Malformed payloads of every kind for the message of ``name``."""
+    cls = MESSAGE_FOR_KEY[name]
+    junk = [b"", b"\xff" * 7, os.urandom(64), msgpack.packb([1, 2]), msgpack.packb({"v": 1}), msgpack.packb({"v": 99})]
+    if cls.__name__ == "Frame":
+        junk.append(msgpack.packb({"v": 1, "seq": 1, "stamp_ns": 1, "width": 10**5, "height": 10**4, "encoding": "rgb8", "data": b"x"}))
+        junk.append(msgpack.packb({"v": 1, "seq": 1, "stamp_ns": 1, "width": 2000, "height": 500, "encoding": "jpeg", "data": b"\xff\xd8garbage"}))
+        junk.append(msgpack.packb({"v": 1, "seq": 1, "stamp_ns": 1, "width": 64, "height": 16, "encoding": "rgb8", "data": b"\0" * 64 * 16 * 3}))
+    if cls is Velocity:
+        junk.append(msgpack.packb({"v": 1, "stamp_ns": 1, "linear_x_mps": math.nan, "linear_y_mps": 0.0, "angular_z_radps": math.inf}))
+    return junk
+
+
+async def test_garbage_on_every_key_never_kills_a_service(system):
+    proc, port = system
+    await wait_all_live(port)
+    async with client_bus(port) as bus:
+        velocities = bus.subscribe_latest(bus.keys.cmd_velocity, Velocity.decode)
+        for _ in range(5):
+            for name in keys.ALL_KEYS:
+                for junk in garbage_for(name):
+                    bus.put(name, junk)
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(1.0)
+        assert proc.alive()
+        assert set(SERVICES) <= set(await live_services(port))
+        # Fusion is still ticking and never commanded motion from garbage.
+        got = await velocities.next(timeout=5.0)
+        assert got.msg.is_zero
+    assert len(processes_with(f"--connect {endpoint(port)}")) == len(SERVICES)

@@ -1,0 +1,176 @@
+"""Message contracts: round trips, validation, and fuzzing every decoder."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.messages import (
+    MESSAGE_FOR_KEY,
+    Detections,
+    EStop,
+    Frame,
+    Instruction,
+    MessageError,
+    Odom,
+    Scan,
+    Scores,
+    Velocity,
+)
+
+IMG = (np.arange(4 * 6 * 3) % 256).astype(np.uint8).reshape(4, 6, 3)
+
+VALID = {
+    "frame": Frame.from_image(IMG, seq=3, stamp_ns=10, source="test"),
+    "instruction": Instruction(id=1, text="Go to the kitchen", stamp_ns=5, mode="clip"),
+    "scores": Scores(
+        model="ViT-B-32",
+        frame_seq=3,
+        frame_stamp_ns=10,
+        stamp_ns=11,
+        instruction_id=1,
+        sector_yaw_rad=(2.0, 1.0, -1.0),
+        similarity=(0.2, 0.3, 0.25),
+        normalized=(0.1, 1.0, 0.55),
+        compute_ms=4.5,
+    ),
+    "detections": Detections(frame_seq=3, stamp_ns=12, labels=("table",), boxes_xyxy=((1, 2, 30, 40),), scores=(0.9,)),
+    "velocity": Velocity(stamp_ns=1, linear_x_mps=0.3, linear_y_mps=0.0, angular_z_radps=-0.2, heading_rad=-0.4, reason="track"),
+    "scan": Scan(
+        stamp_ns=1, angle_min_rad=-1.9, angle_increment_rad=0.01, range_min_m=0.05, range_max_m=25.0,
+        ranges_m=(1.0, math.inf, 2.5),
+    ),
+    "odom": Odom(stamp_ns=1, x_m=1.0, y_m=-2.0, yaw_rad=0.5),
+    "estop": EStop(stamp_ns=1, engaged=True, reason="operator"),
+}
+TYPES = sorted({type(m) for m in VALID.values()}, key=lambda t: t.__name__)
+
+
+@pytest.mark.parametrize("name", sorted(VALID))
+def test_roundtrip(name):
+    msg = VALID[name]
+    back = type(msg).decode(msg.encode())
+    assert back == msg
+    assert msgpack.unpackb(msg.encode())["v"] == 1
+
+
+def test_every_key_has_a_message_type():
+    from common import keys
+
+    assert set(keys.ALL_KEYS) <= set(MESSAGE_FOR_KEY)
+
+
+def test_frame_image_roundtrip_rgb8_and_jpeg():
+    img = np.random.default_rng(0).integers(0, 255, (50, 80, 3), dtype=np.uint8)
+    raw = Frame.decode(Frame.from_image(img, seq=1, stamp_ns=1).encode())
+    assert np.array_equal(raw.image(), img)
+    smooth = np.repeat(np.linspace(0, 255, 80, dtype=np.uint8)[None, :, None], 50, 0).repeat(3, 2)
+    jpg = Frame.decode(Frame.from_image(smooth, seq=1, stamp_ns=1, encoding="jpeg", jpeg_quality=95).encode())
+    assert jpg.encoding == "jpeg" and jpg.image().shape == (50, 80, 3)
+    assert np.abs(jpg.image().astype(int) - smooth).mean() < 3
+
+
+def payload(msg, **changes):
+    d = msg.to_dict()
+    d.update(changes)
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "cls,data,why",
+    [
+        (Frame, payload(VALID["frame"], width=100_000, height=100_000), "width"),
+        (Frame, payload(VALID["frame"], width=10_000, height=10_000, data=b"\0" * 12), "pixels"),
+        (Frame, payload(VALID["frame"], data=b"\0" * 5), "needs"),
+        (Frame, payload(VALID["frame"], encoding="jpeg"), "JPEG"),
+        (Frame, payload(VALID["frame"], encoding="png"), "encoding"),
+        (Velocity, payload(VALID["velocity"], linear_x_mps=float("nan")), "finite"),
+        (Velocity, payload(VALID["velocity"], angular_z_radps=float("inf")), "finite"),
+        (Velocity, payload(VALID["velocity"], linear_x_mps="fast"), "number"),
+        (Velocity, payload(VALID["velocity"], reason="because"), "reason"),
+        (Velocity, payload(VALID["velocity"], v=2), "version"),
+        (Instruction, payload(VALID["instruction"], id=-1), "id"),
+        (Instruction, payload(VALID["instruction"], text=None), "string"),
+        (Instruction, payload(VALID["instruction"], mode="fast"), "mode"),
+        (Scores, payload(VALID["scores"], similarity=[0.1, 0.2]), "similarity"),
+        (Scores, payload(VALID["scores"], normalized=[0.1, float("nan"), 0.3]), "normalized"),
+        (Scores, payload(VALID["scores"], sector_yaw_rad=[]), "sector"),
+        (Detections, payload(VALID["detections"], boxes_xyxy=[[5, 5, 1, 1]]), "order"),
+        (Detections, payload(VALID["detections"], scores=[]), "lengths"),
+        (Scan, payload(VALID["scan"], ranges_m=[1.0, float("nan")]), "ranges_m"),
+        (Scan, payload(VALID["scan"], ranges_m=[-1.0]), "ranges_m"),
+        (Scan, payload(VALID["scan"], angle_increment_rad=0.0), "increment"),
+        (EStop, payload(VALID["estop"], engaged=1), "boolean"),
+        (Odom, msgpack.packb({"v": 1, "stamp_ns": 1, "x_m": 0.0}), "missing"),
+        (Odom, msgpack.packb([1, 2, 3]), "map"),
+        (Odom, b"\xc1", "msgpack"),
+    ],
+)
+def test_invalid_payloads_name_the_problem(cls, data, why):
+    with pytest.raises(MessageError, match=why):
+        cls.decode(data)
+
+
+def test_extra_fields_are_ignored_for_forward_compatibility():
+    assert Odom.decode(payload(VALID["odom"], new_field=[1, 2])) == VALID["odom"]
+
+
+def test_construction_validates_too():
+    with pytest.raises(MessageError):
+        Velocity(stamp_ns=1, linear_x_mps=math.nan, linear_y_mps=0.0, angular_z_radps=0.0)
+    with pytest.raises(MessageError):
+        Scores(
+            model="m", frame_seq=0, frame_stamp_ns=0, stamp_ns=0, instruction_id=0,
+            sector_yaw_rad=np.array([0.0, 1.0]), similarity=np.array([0.0, np.nan]), normalized=np.array([0.1, 1.0]),
+        )
+
+
+# -- fuzzing ----------------------------------------------------------------------------
+FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+msgpack_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20) | st.binary(max_size=40),
+    lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=12), children, max_size=5),
+    max_leaves=20,
+)
+
+
+@pytest.mark.parametrize("cls", TYPES, ids=lambda c: c.__name__)
+@FUZZ
+@given(data=st.binary(max_size=300))
+def test_fuzz_random_bytes_only_raise_message_error(cls, data):
+    try:
+        cls.decode(data)
+    except MessageError:
+        pass
+
+
+@pytest.mark.parametrize("name", sorted(VALID))
+@FUZZ
+@given(data=st.data())
+def test_fuzz_mutated_fields_decode_valid_or_raise_message_error(name, data):
+    msg = VALID[name]
+    d = msg.to_dict()
+    fields = [f.name for f in dataclasses.fields(msg)] + ["v"]
+    for _ in range(data.draw(st.integers(1, 3))):
+        field = data.draw(st.sampled_from(fields))
+        if data.draw(st.booleans()):
+            d.pop(field, None)
+        else:
+            d[field] = data.draw(msgpack_values)
+    raw = msgpack.packb(d, use_bin_type=True)
+    try:
+        out = type(msg).decode(raw)
+    except MessageError:
+        return
+    # Whatever decodes is a valid message: it re-encodes and decodes to itself.
+    assert type(msg).decode(out.encode()) == out
+    for value in dataclasses.asdict(out).values():
+        if isinstance(value, float):
+            assert not math.isnan(value)
