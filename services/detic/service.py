@@ -11,11 +11,12 @@ issue's work, and until then nothing is published on ``scores/detic``.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import dataclass
 
 from common.bus import Bus
-from common.scorer import run_scorer_loop
+from common.messages import Frame
 from common.settings import Settings as _Base
 from common.settings import setting
 
@@ -28,4 +29,7 @@ class Settings(_Base):
 
 
 async def main(settings: Settings, bus: Bus) -> None:
-    await run_scorer_loop(bus, settings.max_rate_hz, score=None, log=log)
+    frames = bus.subscribe_latest(bus.keys.frames_equirect, Frame.decode)
+    await frames.next()
+    log.warning("no scoring backend in this version: frames are not scored")
+    await asyncio.Event().wait()

@@ -1,0 +1,91 @@
+"""Sector geometry and score normalisation (the paper's method, exactly).
+
+Pure numpy; no bus, no model. Conventions (REP-103, see docs/design.md):
+column ``u`` of a band of width ``W`` faces yaw(u) = π − 2π(u + 0.5)/W
+(centre forward, edges behind, ``u`` grows to the robot's right). Sector
+``i`` of ``N`` nominally spans columns [iW/N, (i+1)W/N), widened by
+``overlap``·W/N on each side and wrapping modulo W; its centre yaw is
+ψ_i = π − 2π(i + 0.5)/N.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Below this spread of similarities every sector is equally good (a_i = 1).
+FLAT_SPREAD = 1e-6
+
+
+def wrap_angle(theta: float | np.ndarray) -> float | np.ndarray:
+    """Wrap to (−π, π]."""
+    wrapped = np.pi - np.mod(np.pi - np.asarray(theta, dtype=np.float64), 2 * np.pi)
+    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
+
+
+def column_yaw(u: float | np.ndarray, width: int) -> float | np.ndarray:
+    """Yaw (rad) that column ``u`` of a ``width``-wide band faces."""
+    return wrap_angle(np.pi - 2 * np.pi * (np.asarray(u, dtype=np.float64) + 0.5) / width)
+
+
+def yaw_column(yaw: float, width: int) -> float:
+    """Inverse of :func:`column_yaw`: the (fractional) column facing ``yaw``, in [0, width)."""
+    return float(np.mod((np.pi - yaw) * width / (2 * np.pi) - 0.5, width))
+
+
+def sector_yaws(n_split: int) -> np.ndarray:
+    """Centre yaw ψ_i of each of the ``n_split`` sectors, wrapped to (−π, π]."""
+    if n_split < 1:
+        raise ValueError(f"n_split must be >= 1, got {n_split}")
+    i = np.arange(n_split, dtype=np.float64)
+    return wrap_angle(np.pi - 2 * np.pi * (i + 0.5) / n_split)
+
+
+def sector_vectors(n_split: int) -> np.ndarray:
+    """Unit vectors b_i = (cos ψ_i, sin ψ_i), shape (N, 2)."""
+    psi = sector_yaws(n_split)
+    return np.stack([np.cos(psi), np.sin(psi)], axis=1)
+
+
+def sector_columns(width: int, n_split: int, overlap: float = 0.25) -> list[np.ndarray]:
+    """The band columns of each sector, in left-to-right order, wrapping modulo ``width``.
+
+    Bounds are rounded to whole columns: sector i takes
+    round(iW/N − overlap·W/N) .. round((i+1)W/N + overlap·W/N) (exclusive),
+    at most ``width`` columns.
+    """
+    if width < 1 or n_split < 1:
+        raise ValueError(f"width and n_split must be >= 1, got {width}, {n_split}")
+    if not 0.0 <= overlap <= 0.5 * (n_split - 1) + 0.5:
+        raise ValueError(f"overlap must be in [0, (N-1)/2 + 1/2], got {overlap}")
+    step = width / n_split
+    out = []
+    for i in range(n_split):
+        start = int(math.floor(i * step - overlap * step + 0.5))
+        stop = int(math.floor((i + 1) * step + overlap * step + 0.5))
+        stop = min(stop, start + width)
+        out.append(np.arange(start, stop) % width)
+    return out
+
+
+def crop_sectors(band: np.ndarray, n_split: int, overlap: float = 0.25) -> list[np.ndarray]:
+    """Crops of an HxWxC band, one per sector (contiguous copies; wrap-around ones joined)."""
+    return [np.ascontiguousarray(band[:, cols]) for cols in sector_columns(band.shape[1], n_split, overlap)]
+
+
+def normalize(similarity: np.ndarray) -> np.ndarray:
+    """a_i = 0.1 + 0.9 (s_i − s_min)/(s_max − s_min); all 1.0 when the spread is < 1e-6.
+
+    Raises ValueError on NaN or infinite input: a model that produced them
+    must not have its output published.
+    """
+    s = np.asarray(similarity, dtype=np.float64)
+    if s.ndim != 1 or s.size == 0:
+        raise ValueError(f"expected a non-empty 1-D array of similarities, got shape {s.shape}")
+    if not np.isfinite(s).all():
+        raise ValueError(f"non-finite similarity at sectors {np.flatnonzero(~np.isfinite(s)).tolist()}")
+    lo, hi = s.min(), s.max()
+    if hi - lo < FLAT_SPREAD:
+        return np.ones_like(s)
+    return 0.1 + 0.9 * (s - lo) / (hi - lo)
