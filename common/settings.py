@@ -17,7 +17,7 @@ import dataclasses
 import math
 import os
 import typing
-from typing import Any, Mapping, Self
+from typing import Any, ClassVar, Mapping, Self
 
 _MISSING = dataclasses.MISSING
 
@@ -40,7 +40,14 @@ class SettingsError(ValueError):
 
 
 class Settings:
-    """Base for service settings (subclasses are frozen dataclasses)."""
+    """Base for service settings (subclasses are frozen dataclasses).
+
+    A subclass may define ``PRESETS = {"paper": {"field": value, ...}}`` and a
+    ``preset`` field: the named preset's values then apply to every field the
+    flags, environment or overrides leave unset.
+    """
+
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
@@ -103,7 +110,18 @@ class Settings:
             if value is not None:
                 values[f.name] = value
         values.update(overrides)
-        return cls(**values)
+        return cls.with_preset(values.pop("preset", None), **values)
+
+    @classmethod
+    def with_preset(cls, preset: str | None = None, **values: Any) -> Self:
+        """Construct with ``preset``'s values under the explicit ``values``."""
+        if preset is None:
+            return cls(**values)
+        if preset not in cls.PRESETS and preset != "":
+            raise SettingsError(f"preset: {preset!r} is not one of {', '.join(cls.PRESETS) or '(none)'}")
+        merged = dict(cls.PRESETS.get(preset, {}))
+        merged.update(values)
+        return cls(preset=preset, **merged)
 
 
 def _range(lo: float | None, hi: float | None) -> str:

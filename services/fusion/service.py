@@ -1,47 +1,97 @@
-"""Fusion: the reflex loop turning the latest scores into ``cmd/velocity``.
+"""Fusion: the 10 Hz reflex loop turning the latest scores into ``cmd/velocity``.
 
-Reads:     ``scores/clip``, ``scores/detic`` (latest), ``cmd/instruction``
-           (current), ``cmd/estop`` (latched).
-Publishes: ``cmd/velocity`` (Velocity, every period).
-Settings:  see ``python -m services.fusion --help``.
+Reads:     ``scores/clip``, ``scores/detic``, ``sensors/scan`` (latest-only),
+           ``cmd/instruction`` (current; its ``mode`` overrides ``--fusion-mode``),
+           ``cmd/estop`` (latched).
+Publishes: ``cmd/velocity`` (Velocity) every period, with ``reason`` one of
+           track, blocked, stale, idle, estop and ``mode`` the modalities used.
+Settings:  ``python -m services.fusion --help``; ``--preset paper`` gives the
+           paper's numbers (n_extract 2, turn threshold 0.6 rad, k 0.5,
+           10 Hz, 1.0 m/s).
 
-This version runs the loop and its safe outcomes only: zero with reason
-``idle`` (no or empty instruction), ``estop`` (engaged) or ``stale`` (no
-fresh scores). Heading fusion and the obstacle gate are the fusion issue's
-work.
+The math is in services.fusion.logic, the rules in
+services.fusion.controller; this module only wires them to the bus.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
 from common.bus import Bus, Traffic
 from common.clock import ticks
-from common.instruction import CurrentInstruction
 from common.estop import LatchedEStop
-from common.messages import Velocity
+from common.instruction import CurrentInstruction
+from common.messages import Scan, Scores, Velocity
 from common.settings import Settings as _Base
-from common.settings import setting
+from common.settings import SettingsError, setting
+from services.fusion.controller import ControlParams, ReflexController
+from services.fusion.logic import BASES, FUSION_MODES
 
 log = logging.getLogger("fusion")
 
 
 @dataclass(frozen=True)
 class Settings(_Base):
+    PRESETS = {
+        "paper": {
+            "n_extract": 2,
+            "turn_threshold_rad": 0.6,
+            "k_turn": 0.5,
+            "rate_hz": 10.0,
+            "linear_speed_mps": 1.0,
+        }
+    }
+
+    preset: str = setting("", "named set of defaults: 'paper' for the paper's values", choices=("", "paper"))
     rate_hz: float = setting(10.0, "control loop rate (paper: 10)", min=0.1, max=1000.0)
+    fusion_mode: str = setting("all", "modalities: all (CLIP x Detic), clip, detic; an instruction may override it", choices=FUSION_MODES)
+    base: str = setting("diff", "diff: differential drive, omni: omnidirectional", choices=BASES)
+    n_extract: int = setting(2, "how many best sectors make the heading (paper: 2)", min=1, max=256)
+    turn_threshold_rad: float = setting(0.6, "drive forward only when |heading| is below this (paper: 0.6)", min=0.0, max=3.1416)
+    k_turn: float = setting(0.5, "angular gain: omega = k_turn * heading (paper: 0.5)", min=0.0, max=10.0)
+    linear_speed_mps: float = setting(0.3, "forward speed when tracking (paper: 1.0)", min=0.0, max=5.0)
+    stale_after_ms: float = setting(1000.0, "scores older than this are ignored", min=1.0, max=60000.0)
+    stop_distance_m: float = setting(0.7, "stop when an obstacle in the corridor is closer than this, from the base centre", min=0.0, max=20.0)
+    robot_half_width_m: float = setting(0.3, "half the robot's width (Fetch: 0.3)", min=0.0, max=5.0)
+    margin_m: float = setting(0.05, "extra clearance on each side of the corridor", min=0.0, max=5.0)
+    require_scan: bool = setting(True, "no linear motion without a fresh scan (turn off only in simulation)")
+    scan_timeout_ms: float = setting(500.0, "a scan older than this is not fresh", min=1.0, max=60000.0)
+    ema_alpha: float = setting(0.0, "smoothing of a_i over frames: weight of the past, 0 = off", min=0.0, max=0.99)
+
+    def check(self) -> None:
+        if self.stop_distance_m and self.stop_distance_m < self.robot_half_width_m:
+            raise SettingsError(
+                f"stop_distance_m: {self.stop_distance_m} is inside the robot (robot_half_width_m {self.robot_half_width_m})"
+            )
+
+    def control(self) -> ControlParams:
+        names = {f.name for f in dataclasses.fields(ControlParams)}
+        return ControlParams(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
 
 
 async def main(settings: Settings, bus: Bus) -> None:
+    keys = bus.keys
     instruction = CurrentInstruction(bus)
     estop = LatchedEStop(bus)
-    pub = bus.publisher(bus.keys.cmd_velocity, Traffic.CONTROL)
-    async for _ in ticks(settings.rate_hz, bus.clock):
-        current = instruction.current()
-        if estop.engaged:
-            reason = "estop"
-        elif current is None or current.is_stop:
-            reason = "idle"
-        else:
-            reason = "stale"
-        pub.put(Velocity(bus.clock.time_ns(), 0.0, 0.0, 0.0, reason=reason))
+    clip = bus.subscribe_latest(keys.scores_clip, Scores.decode)
+    detic = bus.subscribe_latest(keys.scores_detic, Scores.decode)
+    scan = bus.subscribe_latest(keys.sensors_scan, Scan.decode)
+    pub = bus.publisher(keys.cmd_velocity, Traffic.CONTROL)
+    controller = ReflexController(settings.control())
+    last_note = last_reason = None
+    try:
+        async for _ in ticks(settings.rate_hz, bus.clock):
+            decision = controller.step(
+                bus.clock.time_ns(), instruction.current(), clip.latest(), detic.latest(), scan.latest(), estop.engaged
+            )
+            pub.put(decision.velocity)
+            v = decision.velocity
+            if decision.note != last_note or v.reason != last_reason:
+                level = logging.INFO if v.reason in ("track", "idle") and not decision.note else logging.WARNING
+                log.log(level, decision.note or v.reason, extra={"fields": {"reason": v.reason, "mode": v.mode or "-"}})
+                last_note, last_reason = decision.note, v.reason
+    finally:
+        # Leaving the loop (shutdown, crash): tell the base to stop now rather than at its timeout.
+        pub.put(Velocity(bus.clock.time_ns(), 0.0, 0.0, 0.0, reason="idle"))

@@ -1,0 +1,186 @@
+"""The controller's rules on a fake clock: staleness, fallback, instruction change, e-stop, scan."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from common.bus import MemoryBus, MemoryNetwork, Received
+from common.clock import FakeClock
+from common.messages import EStop, Instruction, Scores, Velocity
+from common.sectors import sector_yaws
+from services.fusion import service as fusion
+from services.fusion.controller import ControlParams, ReflexController
+from tests.test_fusion_logic import fetch_scan, wall_ahead
+
+MS = 1_000_000
+Y8 = tuple(sector_yaws(8).tolist())
+GO = Instruction(id=1, text="go to the kitchen", stamp_ns=0)
+
+
+def scores(clock: FakeClock, a, model="clip", ins=GO, seq=1, age_ms=0.0) -> Received[Scores]:
+    stamp = clock.time_ns() - int(age_ms * MS)
+    msg = Scores(model, seq, stamp, stamp, ins.id, Y8, tuple(0.5 for _ in a), tuple(a), compute_ms=1.0)
+    return Received(f"scores/{model}", msg, stamp)
+
+
+LEFT = [0.1, 0.1, 1.0, 0.5, 0.1, 0.1, 0.1, 0.1]  # best 67.5° left, then 22.5° left
+AHEAD = [0.1, 0.1, 0.1, 1.0, 1.0, 0.1, 0.1, 0.1]  # straight ahead
+RIGHT = [0.1, 0.1, 0.1, 0.1, 0.5, 1.0, 0.1, 0.1]
+
+
+@pytest.fixture
+def clock():
+    return FakeClock()
+
+
+def fresh_scan(clock: FakeClock, **kw) -> Received:
+    return Received("sensors/scan", dataclasses.replace(fetch_scan(**kw), stamp_ns=clock.time_ns()), clock.time_ns())
+
+
+def step(ctl, clock, ins=GO, clip=None, detic=None, scan="clear", estop=False):
+    if scan == "clear":
+        scan = fresh_scan(clock)
+    return ctl.step(clock.time_ns(), ins, clip, detic, scan, estop)
+
+
+def test_all_mode_multiplies_and_tracks(clock):
+    ctl = ReflexController(ControlParams())
+    d = step(ctl, clock, clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
+    v = d.velocity
+    assert (v.reason, v.mode) == ("track", "all")
+    # a tie between 22.5° left and right: the lower index (left) weighs 2, the other 1
+    assert v.heading_rad == pytest.approx(math.atan(math.tan(math.pi / 8) / 3))
+    assert (v.linear_x_mps, v.angular_z_radps) == pytest.approx((0.3, 0.5 * v.heading_rad))
+    # clip says left, detic says right: the product decides
+    d = step(ctl, clock, clip=scores(clock, LEFT), detic=scores(clock, [1.0] * 8, "detic"))
+    assert d.velocity.heading_rad > 0.6 and d.velocity.linear_x_mps == 0.0 and d.velocity.angular_z_radps > 0
+
+
+def test_stale_scores_are_ignored_and_fallback_is_reported(clock):
+    ctl = ReflexController(ControlParams())
+    clip, detic = scores(clock, AHEAD), scores(clock, RIGHT, "detic")
+    clock.advance(0.5)
+    assert step(ctl, clock, clip=clip, detic=detic).velocity.mode == "all"
+    detic_old = scores(clock, RIGHT, "detic", age_ms=1500)
+    d = step(ctl, clock, clip=scores(clock, AHEAD), detic=detic_old)
+    assert (d.velocity.reason, d.velocity.mode) == ("track", "all:clip")
+    assert "detic stale, falling back to clip" in d.note
+    clock.advance(1.0)  # now both are older than 1000 ms
+    d = step(ctl, clock, clip=clip, detic=detic)
+    assert d.velocity.reason == "stale" and d.velocity.is_zero
+
+
+def test_receive_time_also_bounds_age(clock):
+    """A remote clock stamping in the future cannot keep an old score alive."""
+    ctl = ReflexController(ControlParams())
+    got = scores(clock, AHEAD)
+    future = Received(got.key, got.msg, got.received_ns)
+    clock.advance(2.0)
+    assert step(ctl, clock, clip=future, detic=None).velocity.reason == "stale"
+
+
+def test_instruction_change_invalidates_old_scores(clock):
+    ctl = ReflexController(ControlParams())
+    clip = scores(clock, AHEAD)
+    new = Instruction(id=2, text="go to the door", stamp_ns=1)
+    d = step(ctl, clock, ins=new, clip=clip, detic=scores(clock, AHEAD, "detic"))
+    assert d.velocity.reason == "stale" and d.velocity.is_zero
+    d = step(ctl, clock, ins=new, clip=scores(clock, LEFT, ins=new), detic=None)
+    assert d.velocity.reason == "track" and d.velocity.mode == "all:clip"
+
+
+def test_idle_without_or_with_empty_instruction(clock):
+    ctl = ReflexController(ControlParams())
+    assert step(ctl, clock, ins=None, clip=scores(clock, AHEAD)).velocity.reason == "idle"
+    stop = Instruction(id=3, text="  ", stamp_ns=2)
+    assert step(ctl, clock, ins=stop, clip=scores(clock, AHEAD, ins=stop)).velocity.reason == "idle"
+
+
+def test_estop_wins_over_everything(clock):
+    ctl = ReflexController(ControlParams())
+    d = step(ctl, clock, clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"), estop=True)
+    assert d.velocity.reason == "estop" and d.velocity.is_zero
+
+
+def test_single_modality_modes_and_instruction_override(clock):
+    clip, detic = scores(clock, LEFT), scores(clock, RIGHT, "detic")
+    only_clip = ReflexController(ControlParams(fusion_mode="clip"))
+    assert step(only_clip, clock, clip=clip, detic=detic).velocity.heading_rad > 0
+    assert step(only_clip, clock, clip=None, detic=detic).velocity.reason == "stale"
+    ins = Instruction(id=1, text="go", stamp_ns=0, mode="detic")
+    v = step(only_clip, clock, ins=ins, clip=clip, detic=detic).velocity
+    assert v.mode == "detic" and v.heading_rad < 0
+
+
+def test_obstacle_blocks_linear_but_not_rotation(clock):
+    ctl = ReflexController(ControlParams())
+    wall = fresh_scan(clock, walls=[wall_ahead(0.6)])
+    near_ahead = [0.1, 0.1, 0.1, 1.0, 0.6, 0.1, 0.1, 0.1]  # slightly left of forward
+    d = step(ctl, clock, clip=scores(clock, near_ahead), detic=scores(clock, near_ahead, "detic"), scan=wall)
+    assert d.velocity.reason == "blocked" and d.velocity.linear_x_mps == 0.0
+    assert d.velocity.angular_z_radps > 0.0
+    assert "obstacle" in d.note
+
+
+def test_require_scan(clock):
+    strict = ReflexController(ControlParams())
+    d = step(strict, clock, clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"), scan=None)
+    assert d.velocity.reason == "blocked" and "no fresh scan" in d.note
+    lax = ReflexController(ControlParams(require_scan=False))
+    d = step(lax, clock, clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"), scan=None)
+    assert d.velocity.reason == "track" and d.velocity.linear_x_mps == pytest.approx(0.3)
+
+
+def test_omni_base_translates_along_heading(clock):
+    ctl = ReflexController(ControlParams(base="omni", require_scan=False))
+    v = step(ctl, clock, clip=scores(clock, LEFT), detic=scores(clock, LEFT, "detic"), scan=None).velocity
+    assert math.hypot(v.linear_x_mps, v.linear_y_mps) == pytest.approx(0.3)
+    assert math.atan2(v.linear_y_mps, v.linear_x_mps) == pytest.approx(v.heading_rad)
+    assert v.angular_z_radps == 0.0
+
+
+def test_ema_smoothing_averages_over_frames(clock):
+    ctl = ReflexController(ControlParams(fusion_mode="clip", ema_alpha=0.5, require_scan=False))
+    h1 = step(ctl, clock, clip=scores(clock, LEFT, seq=1), scan=None).velocity.heading_rad
+    same = step(ctl, clock, clip=scores(clock, LEFT, seq=1), scan=None).velocity.heading_rad
+    h2 = step(ctl, clock, clip=scores(clock, RIGHT, seq=2), scan=None).velocity.heading_rad
+    raw = step(ReflexController(ControlParams(fusion_mode="clip", require_scan=False)), clock,
+               clip=scores(clock, RIGHT, seq=2), scan=None).velocity.heading_rad
+    assert same == h1  # a repeated frame does not move the average
+    assert raw < h2 < h1  # the average lags between left and right
+
+
+async def test_service_loop_on_memory_bus_with_fake_clock():
+    """The wiring: scores and e-stop in over the bus, velocities out, at the loop's rate."""
+    clock = FakeClock()
+    net = MemoryNetwork()
+    async with MemoryBus(net, clock=clock) as bus, MemoryBus(net, clock=clock) as test:
+        out = test.subscribe_queued("cmd/velocity", Velocity.decode, depth=1000)
+        settings = fusion.Settings(require_scan=False)
+        task = asyncio.create_task(fusion.main(settings, bus))
+        await asyncio.sleep(0)
+        test.put("cmd/instruction", GO)
+        for model in ("clip", "detic"):
+            test.put(f"scores/{model}", scores(clock, AHEAD, model).msg)
+        got = [(await out.next(timeout=2)).msg for _ in range(3)]
+        assert got[-1].reason == "track" and got[-1].linear_x_mps == pytest.approx(0.3)
+        assert np.diff([v.stamp_ns for v in got]).tolist() == [100 * MS, 100 * MS]  # 10 Hz on the fake clock
+        test.put("cmd/estop", EStop(clock.time_ns(), True, "test"))
+        for _ in range(3):
+            last = (await out.next(timeout=2)).msg
+        assert last.reason == "estop" and last.is_zero
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        # leaving the loop sends a final zero
+        while True:
+            try:
+                final = (await out.next(timeout=0.1)).msg
+            except TimeoutError:
+                break
+        assert final.is_zero
