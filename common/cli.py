@@ -4,6 +4,7 @@
     reflexnav router                   only the router, for services started elsewhere
     reflexnav say "Go to the kitchen"  publish an instruction (--stop to stop)
     reflexnav status                   live services, and rate and age of every key
+    reflexnav estop                    engage the latched e-stop (--release to lift it)
 
 Every command but ``up`` is a zenoh client of ``tcp/127.0.0.1:7447`` unless
 told otherwise (the bus flags of ``--help``), and fails at once with a clear
@@ -22,12 +23,12 @@ from typing import Sequence
 
 import msgpack
 
-from common.bus import BusUnavailable, ZenohBus
+from common.bus import BusUnavailable, Traffic, ZenohBus
 from common.instruction import next_instruction_id
 from common.keys import Keys
 from common.launcher import DEFAULT_LISTEN, SERVICES, LaunchPlan, parse_extra_args, up
 from common.log import setup_logging
-from common.messages import MODES, Instruction
+from common.messages import MAX_LABEL_CHARS, MODES, EStop, Instruction
 from common.zconfig import BusOptions, add_bus_arguments, bus_options_from_args, zenoh_config
 
 log = logging.getLogger("reflexnav")
@@ -66,6 +67,43 @@ async def say(args: argparse.Namespace) -> int:
         print(f"instruction {ins.id}: {what} (held by {holders} process{'es' if holders != 1 else ''})")
         return 0
     print(f"instruction {ins.id}: {what} published, but no service confirmed it", file=sys.stderr)
+    return 1
+
+
+# -- estop --------------------------------------------------------------------------------
+def _estop_reason(raw: str) -> str:
+    if len(raw) > MAX_LABEL_CHARS:
+        raise argparse.ArgumentTypeError(f"at most {MAX_LABEL_CHARS} characters, got {len(raw)}")
+    return raw
+
+
+async def estop(args: argparse.Namespace) -> int:
+    """Engage (or ``--release``) the latched e-stop and confirm who holds it.
+
+    The state with the newest ``stamp_ns`` wins at every holder (base,
+    fusion, the launcher). It is re-published until a holder reports
+    exactly this state, so a sample lost while the session settles cannot
+    leave the robot running.
+    """
+    engaged = not args.release
+    bus, _ = _client_bus(args)
+    async with bus:
+        key = bus.keys.cmd_estop
+        state = EStop(stamp_ns=time.time_ns(), engaged=engaged, reason=args.reason)
+        holders = 0
+        deadline = time.monotonic() + args.timeout_s
+        while True:
+            bus.put(key, state, Traffic.CONTROL)
+            replies = await bus.query(key, EStop.decode, timeout_s=min(0.5, args.timeout_s))
+            holders = sum(1 for r in replies if r.msg == state)
+            if holders or time.monotonic() >= deadline:
+                break
+            await asyncio.sleep(0.05)
+    what = "engaged" if engaged else "released"
+    if holders:
+        print(f"e-stop {what} (held by {holders} process{'es' if holders != 1 else ''})")
+        return 0
+    print(f"e-stop {what}: published, but no service confirmed it", file=sys.stderr)
     return 1
 
 
@@ -156,6 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=1.0, help="how long to wait for holders to answer")
     add_bus_arguments(p, mode_flag="--zenoh-mode")
     p.set_defaults(run=say)
+
+    p = sub.add_parser("estop", help="engage the latched e-stop on cmd/estop (--release to lift it)")
+    p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
+    p.add_argument("--reason", default="", type=_estop_reason, help="why, shown in the holders' logs")
+    p.add_argument("--timeout-s", type=float, default=2.0, help="how long to wait for a holder to confirm")
+    add_bus_arguments(p)
+    p.set_defaults(run=estop)
 
     p = sub.add_parser("status", help="list live services and the rate and age of every key")
     p.add_argument("--duration-s", type=float, default=2.0, help="how long to listen")

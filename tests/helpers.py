@@ -72,13 +72,17 @@ async def wait_for(predicate: Callable[[], bool], timeout: float, what: str, int
 
 
 async def put_until(put: Callable[[], None], received: Callable[[], Awaitable[object]], timeout: float = 10.0):
-    """Publish repeatedly until ``received()`` returns; zenoh routes declarations asynchronously."""
+    """Publish repeatedly until ``received()`` returns; zenoh routes declarations asynchronously.
+
+    ``received`` is retried every 0.1 s: a wait inside it that gives up with
+    AssertionError (``wait_for``) counts as "not yet", like a timeout.
+    """
     deadline = time.monotonic() + timeout
     while True:
         put()
         try:
             return await asyncio.wait_for(received(), 0.1)
-        except (TimeoutError, asyncio.TimeoutError):
+        except (TimeoutError, asyncio.TimeoutError, AssertionError):
             if time.monotonic() > deadline:
                 raise AssertionError(f"nothing received within {timeout} s") from None
 

@@ -1,42 +1,214 @@
 """Base bridge: ``cmd/velocity`` to the robot, the robot's sensors to the bus.
 
-Reads:     ``cmd/velocity`` (queued), ``cmd/estop`` (latched).
-Publishes: to the robot; ``sensors/scan`` and ``state/odom`` from it.
-Settings:  see ``python -m services.base --help``.
+Reads:     ``cmd/velocity`` (Velocity, queued), ``cmd/estop`` (EStop, latched;
+           also served to late joiners); with ``--base ros1|ros2`` the
+           bridge's ``/base_scan`` and ``/odom`` keys.
+Publishes: with ``--base ros1|ros2`` ``geometry_msgs/Twist`` on the bridge's
+           ``/cmd_vel`` key every ``1/publish_hz`` while a command is fresh,
+           zero once when it goes stale, zero every period while the e-stop
+           is engaged, zero on shutdown; ``sensors/scan`` (Scan) and
+           ``state/odom`` (Odom) converted from the robot's messages.
+Backends:  ``--base none`` (dry run: logs what it would send, the default),
+           ``ros1`` (zenoh-bridge-ros1: ROS 1 serialisation under
+           ``{hex(type)}/{md5}/{bridge ns}/{topic}``), ``ros2``
+           (zenoh-bridge-ros2dds: CDR under ``[<ns>/]<topic>``).
+Settings:  ``cmd_timeout_ms`` (500), ``publish_hz`` (20), ``max_linear_mps``
+           (0.5), ``max_angular_radps`` (1.5), ``max_linear_accel_mps2``
+           (0.75, Fetch), ``max_angular_accel_radps2`` (3.0), topic names
+           (``/cmd_vel``, ``/base_scan``, ``/odom``), bridge namespaces, the
+           laser pose in the base frame (Fetch ``laser_link``: x 0.235 m),
+           ``stamp_from``; ``python -m services.base --help`` lists them all.
 
-This version has the dry-run backend ``none`` only, which logs what it would
-send; the ROS 1/ROS 2 bridges and the watchdog are the base bridge issue's
-work.
+The safety rules live in :mod:`services.base.safety` (pure, tested on a fake
+clock); this module only wires them to the bus: commands and e-stop changes
+go into the gate as they arrive, a ``ticks(publish_hz)`` loop sends what the
+gate says, and an engaging e-stop is sent at once rather than on the next
+tick. Bad input never crashes the bridge and never moves the robot: invalid
+payloads are dropped by the bus (counted and logged), non-finite commands by
+the gate.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import re
 from dataclasses import dataclass
 
-from common.bus import Bus
+from common.bus import Bus, QueuedSubscription
+from common.clock import Clock, ticks
+from common.estop import LatchedEStop
 from common.log import RateLimitedLog
 from common.messages import Velocity
 from common.settings import Settings as _Base
-from common.settings import setting
+from common.settings import SettingsError, setting
+from services.base.links import BACKENDS, Link
+from services.base.safety import ZERO, CommandGate, Limits, Outcome, State, Twist
 
 log = logging.getLogger("base")
+
+_ROS_NAME = re.compile(r"^/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+_KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
 @dataclass(frozen=True)
 class Settings(_Base):
-    base: str = setting("none", "robot backend", choices=("none",))
+    base: str = setting("none", "robot backend: none (dry run), ros1, ros2", choices=tuple(BACKENDS))
+    cmd_timeout_ms: int = setting(500, "a command older than this is stale: zero once, then silence", min=50, max=10_000)
+    publish_hz: float = setting(
+        20.0, "rate the current command is republished to the robot (Fetch zeroes after 0.25 s)", min=10.0, max=200.0
+    )
+    max_linear_mps: float = setting(0.5, "clamp on |linear x| and |linear y| (Fetch base: 1.0)", min=0.0, max=5.0)
+    max_angular_radps: float = setting(1.5, "clamp on |angular z|", min=0.0, max=10.0)
+    max_linear_accel_mps2: float = setting(
+        0.75, "per-axis limit on the change of linear speed (Fetch: 0.75)", min=0.01, max=100.0
+    )
+    max_angular_accel_radps2: float = setting(3.0, "limit on the change of angular speed", min=0.01, max=100.0)
+    cmd_vel_topic: str = setting("/cmd_vel", "ROS topic of the base command (geometry_msgs/Twist)")
+    scan_topic: str = setting("/base_scan", "ROS topic of the laser (sensor_msgs/LaserScan); ROS 2 robots often use /scan")
+    odom_topic: str = setting("/odom", "ROS topic of the odometry (nav_msgs/Odometry)")
+    ros1_bridge_namespace: str = setting(
+        "*", "ros1: the bridge-namespace chunk of the bridge's keys to read sensors from ('*' = any bridge)"
+    )
+    ros1_cmd_namespace: str = setting(
+        "reflexnav",
+        "ros1: the concrete namespace chunk the command is published under while ros1_bridge_namespace is '*' "
+        "(a bridge with its default namespace matches any); otherwise ros1_bridge_namespace is used",
+    )
+    ros2_namespace: str = setting("", "ros2: ROS namespace prefixed to every topic key (empty: none)")
+    laser_x_m: float = setting(0.235, "laser position x in the base frame (Fetch laser_link: 0.235)", min=-10.0, max=10.0)
+    laser_y_m: float = setting(0.0, "laser position y in the base frame", min=-10.0, max=10.0)
+    laser_yaw_rad: float = setting(0.0, "laser yaw in the base frame", min=-6.3, max=6.3)
+    stamp_from: str = setting(
+        "header", "stamp_ns of scan/odom: the ROS header stamp (receive time when unset), or the receive time",
+        choices=("header", "receive"),
+    )
+
+    def check(self) -> None:
+        period_ms = 1000.0 / self.publish_hz
+        if self.cmd_timeout_ms < period_ms:
+            raise SettingsError(
+                f"cmd_timeout_ms: {self.cmd_timeout_ms} is shorter than one publish period ({period_ms:.1f} ms)"
+            )
+        for name in ("cmd_vel_topic", "scan_topic", "odom_topic"):
+            if not _ROS_NAME.match(getattr(self, name)):
+                raise SettingsError(f"{name}: {getattr(self, name)!r} is not a ROS topic name like /cmd_vel")
+        if self.ros1_bridge_namespace != "*" and not _KEY_CHUNK.match(self.ros1_bridge_namespace):
+            raise SettingsError(
+                f"ros1_bridge_namespace: {self.ros1_bridge_namespace!r} must be '*' or one chunk of letters, digits, '_.-'"
+            )
+        if not _KEY_CHUNK.match(self.ros1_cmd_namespace):
+            raise SettingsError(f"ros1_cmd_namespace: {self.ros1_cmd_namespace!r} must be one chunk of letters, digits, '_.-'")
+        if self.ros2_namespace.strip("/") and not _ROS_NAME.match(self.ros2_namespace):
+            raise SettingsError(f"ros2_namespace: {self.ros2_namespace!r} is not a ROS namespace like /fetch1")
+
+    @property
+    def ros1_cmd_namespace_resolved(self) -> str:
+        """The concrete chunk the ROS 1 command key carries."""
+        return self.ros1_cmd_namespace if self.ros1_bridge_namespace == "*" else self.ros1_bridge_namespace
+
+    def limits(self) -> Limits:
+        return Limits(
+            cmd_timeout_ns=self.cmd_timeout_ms * 1_000_000,
+            max_linear_mps=self.max_linear_mps,
+            max_angular_radps=self.max_angular_radps,
+            max_linear_accel_mps2=self.max_linear_accel_mps2,
+            max_angular_accel_radps2=self.max_angular_accel_radps2,
+            period_ns=int(1e9 / self.publish_hz),
+        )
+
+
+def open_link(settings: Settings, bus: Bus) -> Link:
+    """Build the configured backend (raises with an install hint when rosbags is missing)."""
+    return BACKENDS[settings.base](settings, bus)
+
+
+class Bridge:
+    """The thin handler: bus events into the gate, the gate's output to the link."""
+
+    def __init__(self, settings: Settings, link: Link, clock: Clock) -> None:
+        self.settings = settings
+        self.gate = CommandGate(settings.limits())
+        self.link = link
+        self.clock = clock
+        self.sent = 0
+        self._state = self.gate.state
+        self._warn = RateLimitedLog(log)
+
+    def send(self, twist: Twist) -> None:
+        try:
+            self.link.send(twist)
+            self.sent += 1
+        except Exception as exc:  # a backend failure must not take the loop down; the robot times out by itself
+            self._warn.warning("send", "could not send to the robot", reason=f"{type(exc).__name__}: {exc}")
+
+    def _note_state(self, why: str = "") -> None:
+        state = self.gate.state
+        if state is not self._state:
+            fields = {"from": self._state.value, "to": state.value}
+            if why:
+                fields["why"] = why
+            log.info("state changed", extra={"fields": fields})
+            self._state = state
+
+    async def take_commands(self, commands: QueuedSubscription[Velocity]) -> None:
+        async for got in commands:
+            outcome = self.gate.on_command(got.msg, self.clock.monotonic_ns())
+            if outcome is Outcome.REJECTED_NON_FINITE:
+                self._warn.warning("nonfinite", "rejected a non-finite command", key=got.key, rejected=self.gate.rejected)
+
+    def apply_estop(self, estop: LatchedEStop) -> None:
+        """Mirror the latched state into the gate; an engaging e-stop is sent at once."""
+        if self.gate.on_estop(estop.engaged, self.clock.monotonic_ns()):
+            state = estop.state
+            reason = state.reason if state is not None else ""
+            if self.gate.estop:
+                log.warning("e-stop engaged: holding zero", extra={"fields": {"reason": repr(reason)}})
+                self.send(ZERO)
+            else:
+                log.info("e-stop released", extra={"fields": {"reason": repr(reason)}})
+            self._note_state()
+
+    async def watch_estop(self, estop: LatchedEStop) -> None:
+        async for _ in estop.sub:
+            self.apply_estop(estop)
+
+    async def publish(self, estop: LatchedEStop) -> None:
+        async for _ in ticks(self.settings.publish_hz, self.clock):
+            self.apply_estop(estop)  # idempotent; covers a change the watcher has not run for yet
+            out = self.gate.tick(self.clock.monotonic_ns())
+            if out is not None:
+                self.send(out)
+            # Here forwarding can only end by staleness (e-stop changes are noted in apply_estop).
+            self._note_state("stale: no fresh command" if self.gate.state is State.IDLE else "")
 
 
 async def main(settings: Settings, bus: Bus) -> None:
+    link = open_link(settings, bus)
+    bridge = Bridge(settings, link, bus.clock)
+    estop = LatchedEStop(bus)
     commands = bus.subscribe_queued(bus.keys.cmd_velocity, Velocity.decode, depth=4)
-    say = RateLimitedLog(log, interval_s=2.0)
-    async for got in commands:
-        cmd = got.msg
-        say.info(
-            "cmd",
-            "dry run: would send",
-            linear_x_mps=cmd.linear_x_mps,
-            angular_z_radps=cmd.angular_z_radps,
-            reason=cmd.reason,
-        )
+    log.info(
+        "bridging",
+        extra={
+            "fields": {
+                "base": settings.base,
+                "to": link.target,
+                "cmd_timeout_ms": settings.cmd_timeout_ms,
+                "publish_hz": settings.publish_hz,
+                "max_linear_mps": settings.max_linear_mps,
+                "max_angular_radps": settings.max_angular_radps,
+            }
+        },
+    )
+    try:
+        async with asyncio.TaskGroup() as tasks:
+            tasks.create_task(bridge.take_commands(commands))
+            tasks.create_task(bridge.watch_estop(estop))
+            tasks.create_task(bridge.publish(estop))
+            for relay in link.relays():
+                tasks.create_task(relay)
+    finally:
+        # Whatever ends the bridge (SIGINT/SIGTERM cancel it), the robot is last told zero.
+        bridge.send(ZERO)
+        log.info("sent zero on shutdown", extra={"fields": {"to": link.target}})
