@@ -5,6 +5,8 @@
     reflexnav say "Go to the kitchen"  publish an instruction (--stop to stop)
     reflexnav status                   live services, and rate and age of every key
     reflexnav estop                    engage the latched e-stop (--release to lift it)
+    reflexnav calibrate ...            make and check the camera's calibration file
+                                       (the same as python -m services.camera calibrate)
 
 Every command but ``up`` is a zenoh client of ``tcp/127.0.0.1:7447`` unless
 told otherwise (the bus flags of ``--help``), and fails at once with a clear
@@ -202,6 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.set_defaults(run=estop)
 
+    # Parsed by services.camera.calibrate (see main); listed here for --help.
+    sub.add_parser("calibrate", help="make and check the camera's calibration file (see 'reflexnav calibrate --help')")
+
     p = sub.add_parser("status", help="list live services and the rate and age of every key")
     p.add_argument("--duration-s", type=float, default=2.0, help="how long to listen")
     add_bus_arguments(p)
@@ -210,6 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["calibrate"]:
+        # Its own parser, shared with `python -m services.camera calibrate`; needs no bus.
+        from services.camera import calibrate
+
+        return calibrate.main(argv[1:], prog="reflexnav calibrate")
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
     try:

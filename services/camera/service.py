@@ -1,51 +1,296 @@
-"""Camera service: publishes the equirectangular band on ``frames/equirect``.
+"""Camera service: the robot's 360° camera to the ``frames/equirect`` band.
 
-Reads:     nothing from the bus (the camera device, file or synthetic source).
-Publishes: ``frames/equirect`` (Frame, latest-only, at up to ``max_rate_hz``).
-Settings:  see ``python -m services.camera --help``.
+Reads:     nothing from the bus; frames from ``--source`` (see sources.py):
+           ``synthetic`` (default, no camera needed), ``uvc:0`` (the
+           Insta360 Air, MJPEG), a video file, an image folder or glob.
+Publishes: ``frames/equirect`` (Frame, latest-only: the newest frame at up
+           to ``max_rate_hz``, never a queue; ``stamp_ns`` = capture time;
+           ``rgb8`` on one host, ``jpeg`` across hosts);
+           ``frames/fisheye`` (Frame, JPEG of the raw camera frame) at
+           ``fisheye_rate_hz`` when that is above 0, for debugging.
+Settings:  see :class:`Settings` or ``python -m services.camera --help``;
+           the calibration file format is in docs/camera.md.
 
-This version renders a synthetic band; the Insta360 Air device, file and
-folder sources and the dual-fisheye stitching are the camera issue's work.
+A dual-fisheye frame is stitched to the band with maps precomputed from the
+calibration when the first frame shows the camera's size (stitch.py); an
+``--input equirect`` frame is resampled the same way; the synthetic band
+passes through. A live device that fails is reopened with backoff while
+nothing is published (consumers see staleness, not old frames); a file
+source that cannot be opened, or ends, stops the service with a one-line
+error and exit status 1. A frame of the wrong size or type is logged and
+skipped. ``python -m services.camera calibrate`` fits the alignment warps
+(calibrate.py).
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
+import math
+import threading
+import time
 from dataclasses import dataclass
 
-from common.bus import Bus
-from common.clock import ticks
+import cv2
+import numpy as np
+
+from common.bus import Bus, Publisher
+from common.log import RateLimitedLog
 from common.messages import ENCODINGS, Frame
 from common.settings import Settings as _Base
-from common.settings import setting
-from services.camera.synthetic import SyntheticBand
+from common.settings import SettingsError, setting
+from services.camera.calibration import Calibration, CalibrationError
+from services.camera.sources import Backoff, Grabbed, Grabber, SourceEnded, SourceError, SourceOptions, make_source, parse_source
+from services.camera.stitch import BandGeometry, EquirectResampler, FisheyeStitcher, FrameSizeError, Passthrough
 
 log = logging.getLogger("camera")
+
+TWO_PI = 2 * math.pi
 
 
 @dataclass(frozen=True)
 class Settings(_Base):
-    source: str = setting("synthetic", "frame source", choices=("synthetic",))
+    source: str = setting(
+        "synthetic", "frame source: synthetic | uvc:N | uvc:/dev/videoN | video:FILE | images:DIR_OR_GLOB | a path"
+    )
+    input: str = setting(
+        "fisheye", "what a camera/file source gives: fisheye (dual fisheye, stitched) or equirect (a panorama)",
+        choices=("fisheye", "equirect"),
+    )
+    calibration: str = setting("", "calibration file (JSON, or YAML with PyYAML); empty = an ideal Insta360 Air")
+    width: int = setting(2000, "band width in pixels (the panorama is width x width/2)", min=16, max=16384)
+    height: int = setting(500, "band height in pixels", min=4, max=8192)
+    band_row_start: int = setting(-1, "first panorama row of the band; -1 centres it (250 for 2000x500)", min=-1, max=8192)
+    yaw_offset_rad: float = setting(
+        0.0, "robot yaw of the front lens's axis, added to the calibration file's yaw_offset_rad", min=-TWO_PI, max=TWO_PI
+    )
     max_rate_hz: float = setting(15.0, "publishing rate cap", min=0.1, max=240.0)
-    width: int = setting(2000, "band width in pixels", min=16, max=16384)
-    height: int = setting(500, "band height in pixels", min=4, max=16384)
     encoding: str = setting("rgb8", "frame encoding: rgb8 on one host, jpeg across hosts", choices=ENCODINGS)
     jpeg_quality: int = setting(90, "JPEG quality when encoding is jpeg", min=1, max=100)
+    fps: float = setting(0.0, "playback rate of files and image folders; 0 = a video's own rate (images: 30)", min=0.0, max=1000.0)
+    loop: bool = setting(False, "restart a video file at its end (image folders always loop)")
+    capture_width: int = setting(2176, "UVC mode width (Insta360 Air: 1472, 2176, 3008)", min=16, max=16384)
+    capture_height: int = setting(1088, "UVC mode height (Insta360 Air: 736, 1088, 1504)", min=16, max=16384)
+    capture_fps: float = setting(30.0, "UVC frame rate to ask for", min=1.0, max=240.0)
+    fisheye_rate_hz: float = setting(0.0, "also publish the raw frame as JPEG on frames/fisheye at this rate; 0 = off", min=0.0, max=60.0)
+    retry_max_s: float = setting(5.0, "longest wait between attempts to reopen a live device", min=0.05, max=300.0)
+
+    def check(self) -> None:
+        try:
+            parse_source(self.source)
+        except ValueError as exc:
+            raise SettingsError(f"source: {exc}") from None
+        try:
+            self.band()
+        except ValueError as exc:
+            raise SettingsError(f"width/height/band_row_start: {exc}") from None
+
+    def band(self) -> BandGeometry:
+        return BandGeometry(self.width, self.height, None if self.band_row_start < 0 else self.band_row_start)
+
+    def source_options(self) -> SourceOptions:
+        return SourceOptions(
+            kind=self.input,
+            fps=self.fps,
+            loop=self.loop,
+            capture_width=self.capture_width,
+            capture_height=self.capture_height,
+            capture_fps=self.capture_fps,
+            band_width=self.width,
+            band_height=self.height,
+            synthetic_rate_hz=self.max_rate_hz,
+        )
+
+    def load_calibration(self) -> Calibration:
+        return Calibration.load(self.calibration) if self.calibration else Calibration()
+
+
+# ---------------------------------------------------------------------------------------
+# Per-frame work (no bus)
+# ---------------------------------------------------------------------------------------
+
+
+def encode_band(band_bgr: np.ndarray, encoding: str, jpeg_quality: int) -> bytes:
+    """The Frame payload of a BGR band: RGB bytes, or a JPEG file."""
+    if encoding == "jpeg":
+        ok, buf = cv2.imencode(".jpg", band_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            raise ValueError("JPEG encoding failed")
+        return buf.tobytes()
+    return cv2.cvtColor(band_bgr, cv2.COLOR_BGR2RGB).tobytes()
+
+
+class Pipeline:
+    """A source frame to a ``Frame`` message: stitch (or resample), encode, wrap.
+
+    The band maker is built from the first frame's size (the maps are the
+    heavy part, done once); a later frame of another size or type is logged
+    (rate-limited) and skipped. Not thread-safe: one frame at a time.
+    """
+
+    def __init__(self, settings: Settings, calibration: Calibration, source_name: str, source_kind: str) -> None:
+        self.settings = settings
+        self.calibration = calibration
+        self.source_name = source_name
+        self.kind = source_kind
+        self.band = settings.band()
+        self.maker: FisheyeStitcher | EquirectResampler | Passthrough | None = None
+        self._out = np.empty(self.band.shape, np.uint8)
+        self._warn = RateLimitedLog(log)
+        self.skipped = 0
+
+    def _build(self, image: np.ndarray) -> None:
+        h, w = image.shape[:2]
+        t0 = time.perf_counter()
+        yaw = self.settings.yaw_offset_rad
+        if self.kind == "fisheye":
+            self.maker = FisheyeStitcher(self.calibration, (w, h), self.band, yaw)
+        elif self.kind == "equirect":
+            self.maker = EquirectResampler((w, h), self.band, self.calibration.yaw_offset_rad + yaw)
+        else:
+            self.maker = Passthrough(self.band)
+        log.info(
+            "band maker ready",
+            extra={"fields": {"kind": self.kind, "input": f"{w}x{h}", "band": f"{self.band.width}x{self.band.height}",
+                              "rows": f"{self.band.row_start}..{self.band.row_start + self.band.height - 1}",  # type: ignore[operator]
+                              "build_ms": round((time.perf_counter() - t0) * 1e3)}},
+        )
+
+    def make_band(self, image: np.ndarray) -> np.ndarray | None:
+        """The BGR band of one source frame, or None (logged) when the frame does not fit."""
+        if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            return self._skip(f"expected HxWx3 uint8, got {getattr(image, 'shape', '?')} {getattr(image, 'dtype', type(image).__name__)}")
+        if self.maker is None:
+            self._build(image)
+        assert self.maker is not None
+        try:
+            return self.maker(image, self._out)
+        except FrameSizeError as exc:
+            return self._skip(str(exc))
+
+    def _skip(self, reason: str) -> None:
+        self.skipped += 1
+        self._warn.warning("skip", "frame skipped", source=self.source_name, reason=reason, skipped=self.skipped)
+        return None
+
+    def process(self, grabbed: Grabbed, seq: int) -> Frame | None:
+        band = self.make_band(grabbed.image)
+        if band is None:
+            return None
+        s = self.settings
+        data = encode_band(band, s.encoding, s.jpeg_quality)
+        return Frame(seq=seq, stamp_ns=grabbed.stamp_ns, width=self.band.width, height=self.band.height,
+                     encoding=s.encoding, data=data, source=self.source_name[:256])
+
+    def fisheye(self, grabbed: Grabbed, seq: int) -> Frame:
+        """The raw frame as JPEG, for ``frames/fisheye``."""
+        image = grabbed.image
+        data = encode_band(image, "jpeg", self.settings.jpeg_quality)
+        return Frame(seq=seq, stamp_ns=grabbed.stamp_ns, width=image.shape[1], height=image.shape[0],
+                     encoding="jpeg", data=data, source=self.source_name[:256])
+
+
+# ---------------------------------------------------------------------------------------
+# The service
+# ---------------------------------------------------------------------------------------
+
+
+class _Newest:
+    """The grabber thread's newest frame (or its fatal error), handed to the event loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._lock = threading.Lock()
+        self._item: Grabbed | None = None
+        self._error: BaseException | None = None
+        self._event = asyncio.Event()
+        #: Frames replaced by a newer one before the loop took them.
+        self.dropped = 0
+
+    def _wake(self) -> None:
+        with contextlib.suppress(RuntimeError):  # loop closed during shutdown
+            self._loop.call_soon_threadsafe(self._event.set)
+
+    def put(self, item: Grabbed) -> None:
+        with self._lock:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+        self._wake()
+
+    def fail(self, exc: BaseException) -> None:
+        with self._lock:
+            self._error = exc
+        self._wake()
+
+    async def wait(self) -> None:
+        """Until a frame or an error is there."""
+        while True:
+            with self._lock:
+                if self._item is not None or self._error is not None:
+                    return
+            self._event.clear()
+            await self._event.wait()
+
+    def take(self) -> Grabbed | None:
+        """The newest frame (None if none); raises the source's fatal error."""
+        with self._lock:
+            item, self._item = self._item, None
+            if item is None and self._error is not None:
+                raise self._error
+            return item
+
+
+def _fatal(what: str, exc: Exception) -> SystemExit:
+    log.error(what, extra={"fields": {"reason": str(exc)}})
+    return SystemExit(1)
 
 
 async def main(settings: Settings, bus: Bus) -> None:
-    source = SyntheticBand(settings.width, settings.height)
+    try:
+        calibration = settings.load_calibration()
+        source = make_source(settings.source, settings.source_options())
+    except (CalibrationError, SourceError) as exc:
+        raise _fatal("camera cannot start", exc) from None
+    pipeline = Pipeline(settings, calibration, source.name, source.kind)
     pub = bus.publisher(bus.keys.frames_equirect)
-    start = bus.clock.monotonic_ns()
-    async for seq in ticks(settings.max_rate_hz, bus.clock):
-        image = source.render((bus.clock.monotonic_ns() - start) / 1e9)
-        pub.put(
-            Frame.from_image(
-                image,
-                seq=seq,
-                stamp_ns=bus.clock.time_ns(),
-                encoding=settings.encoding,
-                jpeg_quality=settings.jpeg_quality,
-                source="synthetic",
-            )
-        )
+    fisheye_pub = bus.publisher(bus.keys.frames_fisheye) if settings.fisheye_rate_hz > 0 else None
+    inbox = _Newest(asyncio.get_running_loop())
+    grabber = Grabber(source, inbox.put, inbox.fail, clock=bus.clock, backoff=Backoff(0.25, settings.retry_max_s))
+    with grabber:
+        try:
+            await _publish(settings, bus, pipeline, inbox, pub, fisheye_pub)
+        except SourceEnded as exc:
+            raise _fatal("camera source ended", exc) from None
+        except (SourceError, CalibrationError) as exc:
+            raise _fatal("camera source failed", exc) from None
+
+
+async def _publish(
+    settings: Settings, bus: Bus, pipeline: Pipeline, inbox: _Newest, pub: Publisher, fisheye_pub: Publisher | None
+) -> None:
+    """The newest frame, at most ``max_rate_hz`` times a second, until cancelled."""
+    clock = bus.clock
+    min_period_ns = int(1e9 / settings.max_rate_hz)
+    fisheye_period_ns = int(1e9 / settings.fisheye_rate_hz) if fisheye_pub is not None else 0
+    last_ns: int | None = None
+    last_fisheye_ns: int | None = None
+    seq = fisheye_seq = 0
+    while True:
+        await inbox.wait()
+        now = clock.monotonic_ns()
+        if last_ns is not None and now - last_ns < min_period_ns:
+            await clock.sleep((min_period_ns - (now - last_ns)) / 1e9)
+        grabbed = inbox.take()
+        if grabbed is None:
+            continue
+        last_ns = clock.monotonic_ns()
+        frame = await asyncio.to_thread(pipeline.process, grabbed, seq)
+        if frame is not None:
+            pub.put(frame)
+            seq += 1
+        if fisheye_pub is not None and (last_fisheye_ns is None or last_ns - last_fisheye_ns >= fisheye_period_ns):
+            last_fisheye_ns = last_ns
+            fisheye_pub.put(await asyncio.to_thread(pipeline.fisheye, grabbed, fisheye_seq))
+            fisheye_seq += 1
