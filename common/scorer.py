@@ -8,11 +8,16 @@ under that robot's namespace.
 
 The model work is a :class:`SectorModel`; this loop owns everything else:
 
-* the instruction: encoded once per new id (``prepare``), in a worker thread;
-  an empty instruction means stop (no scores published for it); a result
-  computed for an instruction that changed meanwhile is dropped;
-* validation: a result with NaN/inf similarities, or the wrong number of
-  sectors, is logged and not published;
+* the instruction: ``prepare`` is called (in a worker thread) whenever the
+  text to score changes, so a model encodes each instruction once and may
+  cache it; an empty instruction means stop (no scores published for it); a
+  result computed for an instruction that changed meanwhile is dropped;
+* robots on different instructions (namespace ``*``): one ``score`` call per
+  instruction text per round, newest instruction first, so none starves;
+* validation: a frame that does not decode or is narrower than ``n_split``
+  columns is skipped alone; a result with NaN/inf similarities, the wrong
+  number of sectors, or a model call that raises, is logged (rate-limited)
+  and not published, and the loop goes on;
 * publishing ``Scores`` (s_i, a_i, sector yaws, frame seq/stamp,
   instruction id, compute time), plus ``Detections`` when the model has them.
 """
@@ -53,7 +58,7 @@ class SectorModel(Protocol):
     name: str
 
     def prepare(self, text: str) -> None:
-        """Encode the instruction ``text`` (called once per new instruction)."""
+        """Encode the instruction ``text``; called whenever the text to score changes (cache per text)."""
 
     def score(self, bands: Sequence[np.ndarray]) -> list[SectorResult]:
         """Score each HxWx3 RGB band against the prepared instruction."""
@@ -61,11 +66,20 @@ class SectorModel(Protocol):
 
 @dataclass
 class ScorerStats:
+    """Counters of one :func:`run_scorer` loop (frames, not batches)."""
+
     scored: int = 0
     published: int = 0
     rejected: int = 0
     stale_results: int = 0
+    #: Frames skipped before scoring: undecodable, or narrower than n_split columns.
+    skipped_frames: int = 0
+    #: Frames whose model call (prepare or score) raised; the loop logs it and goes on.
+    failed: int = 0
     compute_ms: list[float] = field(default_factory=list)
+
+
+Work = tuple[Received[Frame], str, Instruction]
 
 
 async def run_scorer(
@@ -83,75 +97,137 @@ async def run_scorer(
 
     ``scores_key`` and ``detections_key`` are key names without namespace
     (``scores/clip``); each result goes under its frame's robot namespace.
+    Frames of robots that share an instruction text are scored in one
+    ``model.score`` call; robots on different instructions are scored in
+    turn within the same round (newest instruction first), so none starves.
+    A model call that raises is logged (rate-limited) and counted in
+    ``stats.failed``; the loop goes on with the next frame.
     """
-    stats = stats if stats is not None else ScorerStats()
-    keys = bus.keys
-    frames = bus.subscribe_latest(keys.frames_equirect, Frame.decode)
-    instructions = CurrentInstruction(bus)
-    yaws = tuple(sector_yaws(n_split).tolist())
-    warn = RateLimitedLog(log)
+    loop = _Scorer(bus, model, scores_key, detections_key, n_split, log, stats if stats is not None else ScorerStats())
+    frames = bus.subscribe_latest(bus.keys.frames_equirect, Frame.decode)
     min_period_ns = int(1e9 / max_rate_hz)
-    prepared_text: str | None = None  # the instruction text whose embedding the model holds
     last_start = None
-
     while True:
-        await frames.next()  # wait for something new; then take the newest of every robot
+        first = await frames.next()  # wait for something new (this marks it seen) ...
         now = bus.clock.monotonic_ns()
         if last_start is not None and now - last_start < min_period_ns:
             await bus.clock.sleep((min_period_ns - (now - last_start)) / 1e9)
         last_start = bus.clock.monotonic_ns()
-        batch = frames.take_unseen()
-        work: list[tuple[Received[Frame], str, Instruction]] = []
+        # ... then take the newest frame of every robot, the first one's included
+        batch = {first.key: first}
+        batch.update((got.key, got) for got in frames.take_unseen())
+        await loop.score_round(list(batch.values()))
+
+
+class _Scorer:
+    """The state of one :func:`run_scorer` loop and the work of one round."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        model: SectorModel,
+        scores_key: str,
+        detections_key: str | None,
+        n_split: int,
+        log: logging.Logger,
+        stats: ScorerStats,
+    ) -> None:
+        self.bus = bus
+        self.model = model
+        self.scores_key = scores_key
+        self.detections_key = detections_key
+        self.n_split = n_split
+        self.stats = stats
+        self.yaws = tuple(sector_yaws(n_split).tolist())
+        self.instructions = CurrentInstruction(bus)
+        self.warn = RateLimitedLog(log)
+        #: The instruction text whose embedding the model holds.
+        self.prepared: str | None = None
+
+    async def score_round(self, batch: list[Received[Frame]]) -> None:
+        groups: dict[str, list[Work]] = {}
         for got in batch:
-            ns = keys.namespace_of(got.key, FRAMES_EQUIRECT)
-            ins = _instruction_for(instructions, keys, ns)
+            ns = self.bus.keys.namespace_of(got.key, FRAMES_EQUIRECT)
+            ins = self.instruction(ns)
             if ins is not None and not ins.is_stop:
-                work.append((got, ns, ins))
-        if not work:
-            continue
-        # One model serves one instruction at a time; with several robots on
-        # different instructions, the newest instruction's robots go first.
-        target = max((ins for _, _, ins in work), key=lambda i: (i.stamp_ns, i.id))
-        work = [w for w in work if w[2].text == target.text]
-        if prepared_text != target.text:
-            await asyncio.to_thread(model.prepare, target.text)
-            prepared_text = target.text
+                groups.setdefault(ins.text, []).append((got, ns, ins))
+        # One model call serves one instruction; the newest instruction's robots go first.
+        order = sorted(groups.values(), key=lambda ws: max((i.stamp_ns, i.id) for _, _, i in ws), reverse=True)
+        for work in order:
+            await self.score_group(work)
+
+    def instruction(self, ns: str) -> Instruction | None:
+        """The current instruction of the robot in namespace ``ns``."""
+        if self.bus.keys.namespace == "*":
+            return self.instructions.current(Keys(ns).key(CMD_INSTRUCTION))
+        return self.instructions.current()
+
+    async def score_group(self, work: list[Work]) -> None:
+        """Score the frames of robots sharing one instruction text, and publish what is valid."""
+        stats, warn = self.stats, self.warn
+        text = work[0][2].text
         t0 = time.perf_counter()
+        work, images = await asyncio.to_thread(_decode, work, self.n_split, warn, stats)
+        if not work:
+            return
         try:
-            images = await asyncio.to_thread(lambda: [g.msg.image() for g, _, _ in work])
-        except MessageError as exc:
-            warn.warning("decode", "frame does not decode, skipped", reason=str(exc))
-            continue
-        results = await asyncio.to_thread(model.score, images)
+            if self.prepared != text:
+                self.prepared = None  # a failed prepare must not leave a wrong embedding marked current
+                await asyncio.to_thread(self.model.prepare, text)
+                self.prepared = text
+            results = await asyncio.to_thread(self.model.score, images)
+        except Exception as exc:  # a model failure must not end the service; the next frame tries again
+            stats.failed += len(work)
+            warn.warning("model", "model call failed, frames not scored", error=f"{type(exc).__name__}: {exc}"[:300])
+            return
         compute_ms = (time.perf_counter() - t0) * 1e3
         stats.scored += len(work)
         stats.compute_ms.append(compute_ms)
+        if len(results) != len(work):
+            stats.rejected += len(work)
+            warn.warning("count", "model returned a result count unlike the frame count", got=len(results), expected=len(work))
+            return
         for (got, ns, ins), result in zip(work, results):
-            current = _instruction_for(instructions, keys, ns)
+            current = self.instruction(ns)
             if current is None or current.id != ins.id:
                 stats.stale_results += 1  # the instruction changed while we computed
                 continue
-            msg = _scores_message(model.name, got.msg, ins, yaws, result, compute_ms, bus.clock.time_ns(), warn, stats)
+            msg = _scores_message(
+                self.model.name, got.msg, ins, self.yaws, result, compute_ms, self.bus.clock.time_ns(), warn, stats
+            )
             if msg is None:
                 continue
             out = Keys(ns)
-            bus.put(out.key(scores_key), msg)
+            self.bus.put(out.key(self.scores_key), msg)
             stats.published += 1
-            if detections_key and result.detections is not None:
+            if self.detections_key and result.detections is not None:
                 labels, boxes, confidences = result.detections
                 try:
                     det = Detections(got.msg.seq, msg.stamp_ns, labels, boxes, confidences)
                 except MessageError as exc:
                     warn.warning("detections", "invalid detections not published", reason=str(exc))
                 else:
-                    bus.put(out.key(detections_key), det)
+                    self.bus.put(out.key(self.detections_key), det)
 
 
-def _instruction_for(instructions: CurrentInstruction, keys: Keys, ns: str) -> Instruction | None:
-    """The current instruction of the robot in namespace ``ns``."""
-    if keys.namespace == "*":
-        return instructions.current(Keys(ns).key(CMD_INSTRUCTION))
-    return instructions.current()
+def _decode(work: list[Work], n_split: int, warn: RateLimitedLog, stats: ScorerStats) -> tuple[list[Work], list[np.ndarray]]:
+    """Decode each frame (in a worker thread); a frame that cannot be scored is skipped alone."""
+    kept, images = [], []
+    for item in work:
+        frame = item[0].msg
+        try:
+            image = frame.image()
+        except MessageError as exc:
+            stats.skipped_frames += 1
+            warn.warning("decode", "frame does not decode, skipped", key=item[0].key, seq=frame.seq, reason=str(exc))
+            continue
+        if image.shape[1] < n_split:
+            stats.skipped_frames += 1
+            warn.warning("narrow", "frame narrower than n_split columns, skipped", key=item[0].key, width=image.shape[1], n_split=n_split)
+            continue
+        kept.append(item)
+        images.append(image)
+    return kept, images
 
 
 def _scores_message(

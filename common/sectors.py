@@ -53,7 +53,8 @@ def sector_columns(width: int, n_split: int, overlap: float = 0.25) -> list[np.n
 
     Bounds are rounded to whole columns: sector i takes
     round(iW/N − overlap·W/N) .. round((i+1)W/N + overlap·W/N) (exclusive),
-    at most ``width`` columns.
+    at most ``width`` columns; a wider one is trimmed equally at both ends,
+    so the crop stays centred on the sector's yaw ψ_i.
     """
     if width < 1 or n_split < 1:
         raise ValueError(f"width and n_split must be >= 1, got {width}, {n_split}")
@@ -64,7 +65,10 @@ def sector_columns(width: int, n_split: int, overlap: float = 0.25) -> list[np.n
     for i in range(n_split):
         start = int(math.floor(i * step - overlap * step + 0.5))
         stop = int(math.floor((i + 1) * step + overlap * step + 0.5))
-        stop = min(stop, start + width)
+        excess = stop - start - width
+        if excess > 0:  # the whole circle: trim both ends, keep the centre
+            start += excess // 2
+            stop = start + width
         out.append(np.arange(start, stop) % width)
     return out
 

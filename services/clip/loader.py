@@ -1,0 +1,269 @@
+"""Where the CLIP weights come from: a local file or folder, a hub tag, or none.
+
+``--clip-pretrained`` is resolved in this order:
+
+1. ``random``: no weights at all (random initialisation), for benchmarks and
+   smoke runs only; the scores then mean nothing and a warning says so.
+2. An existing local **file** (``.bin``, ``.pt``, ``.pth``, ``.safetensors``; an
+   open_clip state dict such as ``open_clip_pytorch_model.bin``): loaded into
+   the ``--clip-model`` architecture.
+3. An existing local **folder**: with an ``open_clip_config.json`` it is a
+   hub-style model folder (architecture, preprocessing and weights all from
+   it, as open_clip's ``local-dir:`` schema; ``--clip-model`` is then not
+   used); otherwise the checkpoint file in it is used as in 2.
+4. Anything that looks like a path (has a ``/``, starts with ``.``/``~``, or
+   ends in a weights suffix) but does not exist: an error naming it.
+5. Otherwise an open_clip **pretrained tag** of ``--clip-model`` (``openai``,
+   ``laion2b_s34b_b79k``, ...), downloaded or taken from the Hugging Face
+   cache. Offline and not cached, this fails with :data:`OFFLINE_HINT`.
+
+``--clip-model-config FILE`` adds an architecture that open_clip does not
+ship (a model-config JSON with ``embed_dim``, ``vision_cfg``, ``text_cfg``, or
+a hub-style ``open_clip_config.json`` with ``model_cfg`` and optional
+``preprocess_cfg``), registered under the name ``--clip-model`` gives.
+
+Every failure is a :class:`ModelLoadError` whose message says what was tried
+and how to provide weights offline. torch and open_clip are imported only
+when a model is actually loaded, so ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+RANDOM = "random"
+WEIGHT_SUFFIXES = (".bin", ".pt", ".pth", ".safetensors")
+#: What open_clip looks for next to an open_clip_config.json (it ignores ``.pt``).
+HUB_FOLDER_SUFFIXES = (".safetensors", ".bin", ".pth")
+HUB_CONFIG = "open_clip_config.json"
+#: Checkpoint names looked for in a folder, best first (open_clip's own preference).
+FOLDER_CHECKPOINTS = (
+    "open_clip_model.safetensors",
+    "open_clip_pytorch_model.safetensors",
+    "open_clip_pytorch_model.bin",
+    "open_clip_pytorch_model.pth",
+    "model.safetensors",
+    "pytorch_model.bin",
+    "model.pth",
+)
+
+OFFLINE_HINT = """\
+To provide the weights without network access, either:
+  * download them once on a machine with network, e.g.
+      python -c "import open_clip; open_clip.create_model('{model}', pretrained='{tag}')"
+    which stores them in the Hugging Face cache (~/.cache/huggingface, or $HF_HOME);
+    copy that cache here (or point --clip-cache-dir at a copy of its hub/ folder) and run with
+    HF_HUB_OFFLINE=1; or
+  * pass a local copy: --clip-pretrained /path/to/folder holding open_clip_config.json and
+    open_clip_pytorch_model.bin (for ViT-B-32/openai: the files of
+    https://huggingface.co/timm/vit_base_patch32_clip_224.openai), or a checkpoint file:
+    --clip-pretrained /path/to/open_clip_pytorch_model.bin (OpenAI's weights as a bare file
+    need --clip-model ViT-B-32-quickgelu, the activation they were trained with)."""
+
+log = logging.getLogger("clip.loader")
+
+
+class ModelLoadError(RuntimeError):
+    """The model or its weights could not be loaded; the message says why and what to do."""
+
+
+@dataclass(frozen=True)
+class WeightsSource:
+    """What ``--clip-pretrained`` resolved to."""
+
+    kind: str  # "random" | "file" | "folder" | "tag"
+    value: str  # the file, the folder, or the tag
+
+    def describe(self) -> str:
+        return Path(self.value).name if self.kind in ("file", "folder") else self.value
+
+
+def looks_like_path(value: str) -> bool:
+    return os.sep in value or "/" in value or value.startswith((".", "~")) or value.lower().endswith(WEIGHT_SUFFIXES)
+
+
+def resolve_weights(pretrained: str, model_name: str = "ViT-B-32") -> WeightsSource:
+    """Classify ``--clip-pretrained`` (see the module docstring); raises ModelLoadError."""
+    value = pretrained.strip()
+    if not value:
+        raise ModelLoadError("clip_pretrained is empty: give a pretrained tag (e.g. openai), a local file or folder, or 'random'")
+    if value == RANDOM:
+        return WeightsSource("random", value)
+    path = Path(value).expanduser()
+    if path.is_file():
+        return WeightsSource("file", str(path))
+    if path.is_dir():
+        if (path / HUB_CONFIG).is_file():
+            # open_clip would quietly build a random model from a config folder without weights.
+            if not any(p.is_file() and p.suffix in HUB_FOLDER_SUFFIXES for p in path.iterdir()):
+                raise ModelLoadError(
+                    f"clip_pretrained folder {path} has {HUB_CONFIG} but no weights "
+                    f"(a {', '.join(HUB_FOLDER_SUFFIXES)} file such as open_clip_pytorch_model.bin)\n"
+                    + OFFLINE_HINT.format(model=model_name, tag="openai")
+                )
+            return WeightsSource("folder", str(path))
+        for name in FOLDER_CHECKPOINTS:
+            if (path / name).is_file():
+                return WeightsSource("file", str(path / name))
+        found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix in WEIGHT_SUFFIXES)
+        if len(found) == 1:
+            return WeightsSource("file", str(found[0]))
+        what = "no checkpoint" if not found else f"several checkpoints ({', '.join(p.name for p in found)})"
+        raise ModelLoadError(f"clip_pretrained folder {path} has no {HUB_CONFIG} and {what}: pass the checkpoint file itself")
+    if looks_like_path(value):
+        raise ModelLoadError(f"clip_pretrained: no such file or folder: {path}\n" + OFFLINE_HINT.format(model=model_name, tag="openai"))
+    return WeightsSource("tag", value)
+
+
+def read_model_config(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(model_cfg, preprocess_cfg) from an open_clip model-config or hub-style config JSON."""
+    try:
+        obj = json.loads(Path(path).expanduser().read_text())
+    except (OSError, ValueError) as exc:
+        raise ModelLoadError(f"clip_model_config {path}: cannot read it as JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise ModelLoadError(f"clip_model_config {path}: expected a JSON object")
+    model_cfg, preprocess_cfg = (obj["model_cfg"], obj.get("preprocess_cfg", {})) if "model_cfg" in obj else (obj, {})
+    missing = [k for k in ("embed_dim", "vision_cfg", "text_cfg") if k not in model_cfg]
+    if missing:
+        raise ModelLoadError(f"clip_model_config {path}: not an open_clip model config (missing {', '.join(missing)})")
+    return model_cfg, preprocess_cfg
+
+
+@dataclass
+class LoadedClip:
+    """An open_clip model on its device, its tokenizer and what it was loaded from."""
+
+    model: Any
+    tokenizer: Any
+    name: str  # e.g. "open_clip:ViT-B-32/openai", written into Scores.model
+    device: Any  # torch.device
+    dtype: Any  # torch dtype of the encoder's input
+    context_length: int
+
+
+def resolve_device(device: str, precision: str) -> tuple[Any, Any, str]:
+    """(torch.device, input dtype, open_clip precision) for the settings' ``device``/``precision``."""
+    import torch
+
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ModelLoadError(f"device {device}: CUDA is not available here (use --device cpu or auto)")
+    if precision == "auto":
+        precision = "fp16" if dev.type == "cuda" else "fp32"
+    if precision == "fp16" and dev.type != "cuda":
+        raise ModelLoadError("precision fp16 needs a CUDA device (use fp32 or bf16 on the CPU)")
+    dtype = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}[precision]
+    return dev, dtype, precision
+
+
+class _BelowWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.WARNING
+
+
+@contextlib.contextmanager
+def _open_clip_info_muted() -> Iterator[None]:
+    """Drop open_clip's step-by-step INFO lines while it builds the model.
+
+    open_clip logs on the root logger itself (``logging.info``); a filter on
+    the root logger sees only records logged there, so every other logger,
+    and open_clip's warnings, still come through. The service logs its own
+    one-line summary of what was loaded.
+    """
+    root = logging.getLogger()
+    quiet = _BelowWarning()
+    root.addFilter(quiet)
+    try:
+        yield
+    finally:
+        root.removeFilter(quiet)
+
+
+def load_open_clip(
+    model_name: str,
+    pretrained: str,
+    *,
+    model_config: str = "",
+    cache_dir: str = "",
+    device: str = "auto",
+    precision: str = "auto",
+) -> LoadedClip:
+    """Build the open_clip model and tokenizer; every failure is a ModelLoadError."""
+    source = resolve_weights(pretrained, model_name)
+    if model_config and source.kind == "tag":
+        raise ModelLoadError(
+            f"clip_model_config is set, so clip_pretrained must be a local checkpoint or '{RANDOM}', not the hub tag {source.value!r}"
+        )
+    try:
+        import open_clip
+        import torch  # noqa: F401  (open_clip needs it; imported here so a missing one gets the hint)
+    except ImportError as exc:
+        raise ModelLoadError(f"the CLIP backend needs torch and open_clip_torch ({exc}); install: pip install 'reflexnav[models]'") from None
+    dev, dtype, oc_precision = resolve_device(device, precision)
+    kwargs: dict[str, Any] = {"precision": oc_precision, "device": dev, "cache_dir": cache_dir or None}
+
+    with tempfile.TemporaryDirectory(prefix="reflexnav-clip-") as tmp, _open_clip_info_muted():
+        if model_config:
+            model_cfg, preprocess_cfg = read_model_config(model_config)
+            registered = open_clip.get_model_config(model_name)
+            if registered is not None and registered != model_cfg:
+                log.warning("clip_model_config replaces a registered architecture", extra={"fields": {"model": model_name}})
+            # open_clip names a registered config by its file name; write it under --clip-model's.
+            (Path(tmp) / f"{model_name}.json").write_text(json.dumps(model_cfg))
+            open_clip.add_model_config(tmp)
+            if preprocess_cfg:
+                kwargs["force_preprocess_cfg"] = preprocess_cfg
+        if source.kind == "folder":
+            arch = f"local-dir:{source.value}"
+            create_args: tuple[Any, ...] = (arch,)
+        else:
+            arch = model_name
+            if open_clip.get_model_config(model_name) is None and not model_name.startswith(("hf-hub:", "local-dir:")):
+                raise ModelLoadError(
+                    f"clip_model {model_name!r} is not an open_clip architecture (see open_clip.list_models(), "
+                    "e.g. ViT-B-32, ViT-S-32), and no --clip-model-config FILE describes it"
+                )
+            create_args = (model_name, None if source.kind == "random" else source.value)
+            if source.kind == "tag":
+                tags = open_clip.list_pretrained_tags_by_model(model_name)
+                if source.value not in tags:
+                    raise ModelLoadError(
+                        f"clip_pretrained {source.value!r} is neither a local file/folder nor a pretrained tag of "
+                        f"{model_name} (tags: {', '.join(tags) or 'none'})\n" + OFFLINE_HINT.format(model=model_name, tag="openai")
+                    )
+                # OpenAI's weights were trained with QuickGELU; the plain config would run them wrong.
+                tag_cfg = open_clip.get_pretrained_cfg(model_name, source.value)
+                if tag_cfg.get("quick_gelu", False) and not open_clip.get_model_config(model_name).get("quick_gelu", False):
+                    kwargs["force_quick_gelu"] = True
+        try:
+            model = open_clip.create_model(*create_args, **kwargs)
+            tokenizer = open_clip.get_tokenizer(arch)
+        except ModelLoadError:
+            raise
+        except Exception as exc:  # open_clip raises RuntimeError/OSError/ValueError/HF errors
+            hint = OFFLINE_HINT.format(model=model_name, tag=source.value if source.kind == "tag" else "openai")
+            raise ModelLoadError(
+                f"cannot load CLIP {arch} with weights {source.describe()!r}: {type(exc).__name__}: {str(exc)[:600]}\n{hint}"
+            ) from None
+    if source.kind == "random":
+        log.warning("CLIP has random weights (clip_pretrained=random): its scores mean nothing")
+    model.eval()
+    context_length = int(getattr(model, "context_length", 0) or getattr(tokenizer, "context_length", 77))
+    return LoadedClip(
+        model=model,
+        tokenizer=tokenizer,
+        name=f"open_clip:{'local-dir' if source.kind == 'folder' else model_name}/{source.describe()}",
+        device=dev,
+        dtype=dtype,
+        context_length=context_length,
+    )
