@@ -1,0 +1,208 @@
+"""The Detic service as a subprocess over real zenoh (loopback), with real model code.
+
+``python -m services.detic`` runs against an in-test router with the tiny
+random OWL-ViT folder and the real all-MiniLM-L6-v2: frames in, scores and
+detections out for the current instruction, a new instruction used from the
+next frame on, the empty instruction stopping it, frames it cannot use
+(garbage, wrong sizes) survived, and a model it cannot load ending it at
+start with a message that says how to provide the model.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("transformers")
+pytest.importorskip("sentence_transformers")
+
+from common.bus import Traffic  # noqa: E402
+from common.messages import Detections, Frame, Instruction, Scores  # noqa: E402
+from services.detic.offline import save_random_owlvit  # noqa: E402
+from services.detic.vocabulary import lvis_v1  # noqa: E402
+from tests.helpers import Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.models, pytest.mark.slow]
+
+W, H = 2000, 500
+START_TIMEOUT_S = 90.0  # imports and model loads on a shared 2-core machine
+STOP_WINDOW_S = 1.5  # how long frames are sent, and no score may come, under the stop instruction
+
+
+class Output:
+    """The service's log lines as they come (Proc.output() only reads once it has ended)."""
+
+    def __init__(self, proc: Proc) -> None:
+        self.lines: list[str] = []
+        self._stream = proc.popen.stdout
+        proc.popen.stdout = None  # this reader owns the pipe now
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for raw in iter(self._stream.readline, b""):
+            self.lines.append(raw.decode(errors="replace").rstrip())
+
+    def has(self, text: str) -> bool:
+        return any(text in line for line in list(self.lines))
+
+    def text(self) -> str:
+        return "\n".join(self.lines)
+
+
+@pytest.fixture(scope="module")
+def tiny_owlvit(tmp_path_factory):
+    import torch
+
+    torch.set_num_threads(1)
+    return save_random_owlvit(tmp_path_factory.mktemp("owlvit-tiny"), "tiny", seed=0)
+
+
+def frame(seq: int, width: int = W, height: int = H) -> Frame:
+    image = np.random.default_rng(seq).integers(0, 255, (height, width, 3), dtype=np.uint8)
+    return Frame.from_image(image, seq=seq, stamp_ns=time.time_ns(), source="test")
+
+
+@pytest.mark.timeout(240)
+async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
+    port = free_port()
+    async with router_bus(port) as bus:
+        keys = bus.keys
+        scores = bus.subscribe_queued(keys.scores_detic, Scores.decode, depth=256)
+        detections = bus.subscribe_queued(keys.detections_detic, Detections.decode, depth=256)
+        proc = Proc.service(
+            "detic",
+            port,
+            "--detector-model", str(tiny_owlvit),
+            "--device", "cpu",
+            "--torch-threads", "1",
+            "--max-rate-hz", "50",
+            env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
+        )  # fmt: skip
+        out = Output(proc)
+        try:
+            seq = 0
+
+            def next_frame(**size: int) -> Frame:
+                nonlocal seq
+                seq += 1
+                return frame(seq, **size)
+
+            # 1. Instruction 1, then frames until the first score: it names that frame and instruction.
+            first = Instruction(id=1, text="Please look at the microwave oven", stamp_ns=time.time_ns())
+            sent: set[int] = set()
+
+            def put_instruction_and_frame() -> None:
+                bus.put(keys.cmd_instruction, first, Traffic.CONTROL)
+                f = next_frame()
+                sent.add(f.seq)
+                bus.put(keys.frames_equirect, f)
+
+            got = await put_until(put_instruction_and_frame, lambda: scores.next(), timeout=START_TIMEOUT_S)
+            s = got.msg
+            assert s.frame_seq in sent and s.instruction_id == 1 and s.model.startswith("owlvit:")
+            assert s.n == 8 and len(s.sentences) == 8 and all(0.0 <= a <= 1.0 for a in s.normalized)
+            det = (await detections.next(timeout=10.0)).msg  # published with the score, for the same frame
+            assert det.frame_seq == s.frame_seq and len(det.labels) == len(det.boxes_xyxy) == len(det.scores) > 0
+            assert set(det.labels) <= set(lvis_v1().names) and all(0.0 <= c <= 1.0 for c in det.scores)
+            for x0, y0, x1, y1 in det.boxes_xyxy:  # band pixels: x0 on the circle, x1 past W across the seam
+                assert 0.0 <= x0 < W and x0 <= x1 <= x0 + H and 0.0 <= y0 <= y1 <= H
+
+            # 2. Instruction 2: once the service holds it, every frame after is scored for it.
+            async def hold(instruction: Instruction) -> None:
+                """Send ``instruction`` and return once the service answers with it (it holds it)."""
+                bus.put(keys.cmd_instruction, instruction, Traffic.CONTROL)
+                deadline = time.monotonic() + 20.0
+                while True:
+                    held = await bus.query(keys.cmd_instruction, Instruction.decode, timeout_s=1.0)
+                    if any(r.msg.id == instruction.id for r in held):
+                        return
+                    assert time.monotonic() < deadline, f"the service never took instruction {instruction.id}"
+
+            await hold(Instruction(id=2, text="Go to the sofa", stamp_ns=time.time_ns()))
+            boundary = seq + 1
+
+            async def score_after_boundary() -> Scores:
+                while True:
+                    got = await scores.next()
+                    if got.msg.frame_seq >= boundary:
+                        return got.msg
+                    assert got.msg.instruction_id in (1, 2, 4)
+
+            s = await put_until(lambda: bus.put(keys.frames_equirect, next_frame()), score_after_boundary, 30.0)
+            assert s.instruction_id == 2
+
+            # 3. The empty instruction means stop: frames that come while it holds are not scored.
+            await hold(Instruction(id=3, text="", stamp_ns=time.time_ns()))
+            stop_from = seq + 1
+            window_end = time.monotonic() + STOP_WINDOW_S
+            stopped = []
+            while time.monotonic() < window_end:  # an absence can only be watched for a while
+                bus.put(keys.frames_equirect, next_frame())
+                try:
+                    stopped.append(await scores.next(timeout=0.05))
+                except TimeoutError:
+                    pass
+            assert all(got.msg.frame_seq < stop_from and got.msg.instruction_id == 2 for got in stopped), [
+                (got.msg.frame_seq, got.msg.instruction_id) for got in stopped
+            ]
+
+            # ... and the next instruction is scored again, from its first frame on.
+            await hold(Instruction(id=4, text="Find the toilet", stamp_ns=time.time_ns()))
+            boundary = seq + 1
+            s = await put_until(lambda: bus.put(keys.frames_equirect, next_frame()), score_after_boundary, 30.0)
+            assert s.instruction_id == 4
+
+            # 4. Garbage and frames it cannot use: dropped or declined, the service lives on.
+            bus.put(keys.frames_equirect, b"\xff not msgpack")
+            bus.put(keys.frames_equirect, msgpack.packb({"v": 1, "seq": 9, "stamp_ns": 1, "width": W, "height": H,
+                                                        "encoding": "rgb8", "data": b"short"}))  # fmt: skip
+            bus.put(keys.frames_equirect, next_frame(width=8, height=4))
+            await wait_for(lambda: out.has("frame not scored"), 30.0, "the too-small frame declined")
+            other = next_frame(width=320, height=80)  # another size, still a band: scored
+            bus.put(keys.frames_equirect, other)
+
+            async def score_for(wanted: int) -> Scores:
+                while True:
+                    got = await scores.next()
+                    if got.msg.frame_seq >= wanted:
+                        return got.msg
+
+            s = await asyncio.wait_for(score_for(other.seq), 30.0)
+            assert s.frame_seq == other.seq and s.instruction_id == 4
+            last = await put_until(
+                lambda: bus.put(keys.frames_equirect, next_frame()), lambda: score_for(other.seq + 1), 30.0
+            )
+            assert last.instruction_id == 4 and proc.alive()
+            assert out.has("dropped invalid payload")
+        finally:
+            proc.stop()
+            await wait_for(lambda: not proc.alive(), 10.0, "the service stopped")
+            print(out.text()[-5000:])  # shown by pytest when the test fails
+        assert proc.popen.returncode == 0, out.text()[-3000:]
+
+
+@pytest.mark.timeout(180)
+async def test_a_model_it_cannot_load_ends_the_service_at_start_with_how_to_provide_it(tmp_path):
+    port = free_port()
+    async with router_bus(port):
+        proc = Proc.service(
+            "detic",
+            port,
+            "--detector-model", str(tmp_path / "no-such-model"),
+            "--device", "cpu",
+            env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
+        )  # fmt: skip
+        try:
+            await wait_for(lambda: not proc.alive(), START_TIMEOUT_S, "the service gave up")
+        finally:
+            proc.stop()
+    text = proc.output()
+    assert proc.popen.returncode == 2, text[-3000:]  # EXIT_NO_MODEL
+    assert "cannot start" in text and "--detector-model DIR" in text and "HF_HOME" in text
