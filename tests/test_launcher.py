@@ -14,7 +14,7 @@ import msgpack
 import pytest
 
 from common import keys
-from common.messages import MESSAGE_FOR_KEY, Velocity
+from common.messages import MESSAGE_FOR_KEY, Scores, Velocity
 from tests.helpers import Proc, client_bus, endpoint, free_port, processes_with, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -26,10 +26,23 @@ def reflexnav(*args: str) -> list[str]:
     return [sys.executable, "-m", "common.cli", *args]
 
 
+@pytest.fixture(scope="module")
+def model_args(tmp_path_factory) -> list[str]:
+    """``reflexnav up --args`` giving each scorer a tiny random model saved to disk (no hub here)."""
+    from services.clip.offline import save_random_clip
+    from services.detic.offline import save_random_owlvit
+
+    clip = save_random_clip(tmp_path_factory.mktemp("clip"), "tiny-clip")
+    owlvit = save_random_owlvit(tmp_path_factory.mktemp("owlvit"), "tiny")
+    clip_args = f"--clip-model {clip.name} --clip-model-config {clip.config} --clip-pretrained {clip.checkpoint}"
+    detic_args = f"--detector-model {owlvit}"
+    return ["--args", f"clip={clip_args} --cpu-threads 1 --max-rate-hz 5", "--args", f"detic={detic_args} --max-rate-hz 2"]
+
+
 @pytest.fixture
-def system():
+def system(model_args):
     port = free_port()
-    proc = Proc(reflexnav("up", "--listen", endpoint(port)))
+    proc = Proc(reflexnav("up", "--listen", endpoint(port), *model_args))
     yield proc, port
     proc.stop()
     for pid in processes_with(endpoint(port)):
@@ -93,6 +106,28 @@ async def test_say_is_confirmed_and_status_lists_services(system):
     for name in SERVICES + ["launcher"]:
         assert f"\n  {name}" in status.stdout
     assert "frames/equirect" in status.stdout and "cmd/velocity" in status.stdout
+
+
+async def test_an_instruction_flows_from_the_camera_through_both_scorers_to_a_command(system):
+    _, port = system
+    await wait_all_live(port)
+    async with client_bus(port) as bus:
+        clip = bus.subscribe_latest(bus.keys.scores_clip, Scores.decode)
+        detic = bus.subscribe_latest(bus.keys.scores_detic, Scores.decode)
+        velocities = bus.subscribe_latest(bus.keys.cmd_velocity, Velocity.decode)
+        said = await asyncio.to_thread(
+            subprocess.run, reflexnav("say", "--connect", endpoint(port), "Go to the kitchen"), capture_output=True, text=True, timeout=30
+        )
+        assert said.returncode == 0, said.stderr
+        ins_id = int(said.stdout.split()[1].rstrip(":"))
+        for scores in (clip, detic):
+            got = await scores.next(timeout=60.0)
+            assert got.msg.instruction_id == ins_id and len(got.msg.normalized) == 8
+        # Fusion tracks the best sectors; without a laser scan it turns in place (require_scan).
+        deadline = time.monotonic() + 30.0
+        while (got := await velocities.next(timeout=5.0)).msg.reason not in ("track", "blocked"):
+            assert time.monotonic() < deadline, f"fusion still says {got.msg.reason!r}"
+        assert got.msg.linear_x_mps == 0.0
 
 
 def test_cli_without_router_fails_clearly():
