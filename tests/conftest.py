@@ -1,4 +1,3 @@
-import contextlib
 import os
 
 import pytest
@@ -21,3 +20,14 @@ async def bus_pair(request):
 @pytest.fixture
 def anyio_backend():
     return "asyncio"
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Model tests on one torch thread: steadier timings beside other work, and no oversubscription."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import AsyncIterator, Awaitable, Callable, Sequence
@@ -138,6 +139,28 @@ class Proc:
                 self.popen.kill()
                 self.popen.wait(5)
         self.output()
+
+
+
+class LineReader:
+    """A running process's output lines as they come (``Proc.output()`` only reads once it has ended)."""
+
+    def __init__(self, proc: Proc) -> None:
+        self.lines: list[str] = []
+        self._stream = proc.popen.stdout
+        proc.popen.stdout = None  # this reader owns the pipe now
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for raw in iter(self._stream.readline, b""):
+            self.lines.append(raw.decode(errors="replace").rstrip())
+
+    def has(self, text: str) -> bool:
+        return any(text in line for line in list(self.lines))
+
+    def text(self) -> str:
+        return "\n".join(self.lines)
 
 
 def processes_with(marker: str) -> list[int]:

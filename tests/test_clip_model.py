@@ -34,17 +34,10 @@ from services.clip.model import ClipSectorModel  # noqa: E402
 from services.clip.offline import save_random_clip  # noqa: E402
 from services.clip.service import Settings, load_model  # noqa: E402
 
-pytestmark = [pytest.mark.models]
+pytestmark = [pytest.mark.models, pytest.mark.usefixtures("torch_one_thread")]
 
 W, H, N = 2000, 500, 8
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

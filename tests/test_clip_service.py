@@ -13,7 +13,6 @@ provide them.
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 
 import msgpack
@@ -28,7 +27,7 @@ from common.keys import Keys  # noqa: E402
 from common.messages import Frame, Instruction, Scores  # noqa: E402
 from common.sectors import sector_yaws  # noqa: E402
 from services.clip.offline import SavedClip, save_random_clip  # noqa: E402
-from tests.helpers import Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
+from tests.helpers import LineReader, Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.models, pytest.mark.slow]
 
@@ -37,25 +36,6 @@ START_TIMEOUT_S = 90.0  # torch import and model load on a shared 2-core machine
 OFFLINE = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
 
 
-class Output:
-    """The service's log lines as they come (Proc.output() only reads once it has ended)."""
-
-    def __init__(self, proc: Proc) -> None:
-        self.lines: list[str] = []
-        self._stream = proc.popen.stdout
-        proc.popen.stdout = None  # this reader owns the pipe now
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        for raw in iter(self._stream.readline, b""):
-            self.lines.append(raw.decode(errors="replace").rstrip())
-
-    def has(self, text: str) -> bool:
-        return any(text in line for line in list(self.lines))
-
-    def text(self) -> str:
-        return "\n".join(self.lines)
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +74,7 @@ async def score_from(scores, wanted_seq: int) -> Scores:
             return got.msg
 
 
-async def stop_and_check(proc: Proc, out: Output) -> None:
+async def stop_and_check(proc: Proc, out: LineReader) -> None:
     proc.stop()
     await wait_for(lambda: not proc.alive(), 10.0, "the service stopped")
     print(out.text()[-5000:])  # shown by pytest when the test fails
@@ -108,7 +88,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny):
         keys = bus.keys
         scores = bus.subscribe_queued(keys.scores_clip, Scores.decode, depth=256)
         proc = clip_service(port, tiny)
-        out = Output(proc)
+        out = LineReader(proc)
         try:
             seq = 0
 
@@ -190,7 +170,7 @@ async def test_one_process_answers_every_robot_under_its_own_namespace(tiny):
     async with router_bus(port) as bus:
         subs = {ns: bus.subscribe_queued(Keys(ns).scores_clip, Scores.decode, depth=256) for ns in robots}
         proc = clip_service(port, tiny, "--namespace", "*")
-        out = Output(proc)
+        out = LineReader(proc)
         try:
             sent: dict[str, set[int]] = {ns: set() for ns in robots}
             seq = 0

@@ -25,18 +25,11 @@ from services.detic.service import Settings, build_scorer, sector_results  # noq
 from services.detic.tiling import tile_layout  # noqa: E402
 from services.detic.vocabulary import parse_vocabulary  # noqa: E402
 
-pytestmark = [pytest.mark.models]
+pytestmark = [pytest.mark.models, pytest.mark.usefixtures("torch_one_thread")]
 
 W, H, N = 2000, 500, 8
 KITCHEN = parse_vocabulary("microwave oven\nkettle\nbookcase\nsofa\ntoilet\n", "kitchen")
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _few_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

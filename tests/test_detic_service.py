@@ -11,7 +11,6 @@ start with a message that says how to provide the model.
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 
 import msgpack
@@ -26,7 +25,7 @@ from common.bus import Traffic  # noqa: E402
 from common.messages import Detections, Frame, Instruction, Scores  # noqa: E402
 from services.detic.offline import save_random_owlvit  # noqa: E402
 from services.detic.vocabulary import lvis_v1  # noqa: E402
-from tests.helpers import Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
+from tests.helpers import LineReader, Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.models, pytest.mark.slow]
 
@@ -35,25 +34,6 @@ START_TIMEOUT_S = 90.0  # imports and model loads on a shared 2-core machine
 STOP_WINDOW_S = 1.5  # how long frames are sent, and no score may come, under the stop instruction
 
 
-class Output:
-    """The service's log lines as they come (Proc.output() only reads once it has ended)."""
-
-    def __init__(self, proc: Proc) -> None:
-        self.lines: list[str] = []
-        self._stream = proc.popen.stdout
-        proc.popen.stdout = None  # this reader owns the pipe now
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        for raw in iter(self._stream.readline, b""):
-            self.lines.append(raw.decode(errors="replace").rstrip())
-
-    def has(self, text: str) -> bool:
-        return any(text in line for line in list(self.lines))
-
-    def text(self) -> str:
-        return "\n".join(self.lines)
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +65,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             "--max-rate-hz", "50",
             env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
         )  # fmt: skip
-        out = Output(proc)
+        out = LineReader(proc)
         try:
             seq = 0
 
