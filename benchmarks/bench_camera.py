@@ -131,6 +131,7 @@ async def _service_path(frames: dict[tuple[int, int], np.ndarray], repeats: int)
                     while received[0] == 0 and asyncio.get_running_loop().time() < deadline:
                         one()  # until zenoh has routed the subscription
                         await asyncio.sleep(0.05)
+                    await asyncio.sleep(0.2)  # let the routing frames land before counting
                     with lock:
                         before = received[0]
                     t = median_time_s(one, repeats=repeats, warmup=3)

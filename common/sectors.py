@@ -92,4 +92,4 @@ def normalize(similarity: np.ndarray) -> np.ndarray:
     lo, hi = s.min(), s.max()
     if hi - lo < FLAT_SPREAD:
         return np.ones_like(s)
-    return 0.1 + 0.9 * (s - lo) / (hi - lo)
+    return 0.1 + 0.9 * ((s - lo) / (hi - lo))  # the ratio first: exactly 0.1 at s_min, 1.0 at s_max

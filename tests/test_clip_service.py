@@ -112,7 +112,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny):
             assert s.frame_seq in sent and s.instruction_id == 1
             assert s.model == "open_clip:tiny-clip/tiny-clip.pt" and s.n == N and s.sentences == ()
             assert np.allclose(s.sector_yaw_rad, sector_yaws(N))
-            assert all(0.1 - 1e-9 <= a <= 1.0 for a in s.normalized) and max(s.normalized) == 1.0
+            assert all(0.1 - 1e-9 <= a <= 1.0 for a in s.normalized) and max(s.normalized) == 1.0, (s.similarity, s.normalized)
             assert all(-1.0 <= x <= 1.0 for x in s.similarity) and s.compute_ms > 0
             assert out.has("model loaded") and out.has("input=32x32")
 

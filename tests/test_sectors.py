@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.sectors import column_yaw, crop_sectors, normalize, sector_columns, sector_vectors, sector_yaws, wrap_angle, yaw_column
 
@@ -66,3 +68,19 @@ def test_wrap_angle_range():
     assert wrap_angle(math.pi) == pytest.approx(math.pi)
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=2, max_size=64),
+    st.floats(1e-5, 1.0),
+)
+def test_normalize_is_exactly_point_one_to_one(values, scale):
+    """The lowest sector gets exactly 0.1 and the highest exactly 1.0, whatever the rounding."""
+    s = np.asarray(values) * scale
+    a = normalize(s)
+    if s.max() - s.min() < 1e-6:
+        assert np.array_equal(a, np.ones_like(s))
+    else:
+        assert a[np.argmax(s)] == 1.0 and a[np.argmin(s)] == 0.1
+        assert np.all((a >= 0.1) & (a <= 1.0))
