@@ -2,7 +2,7 @@
 
 Figures (each a median over repeated runs after warm-up, ``cv2.setNumThreads(1)``):
 
-* stitch alone, 3008x1504 and 1472x736 dual fisheye → 2000x500 band, with a
+* stitch alone, 3008x1504, 2176x1088 (the default mode) and 1472x736 dual fisheye → 2000x500 band, with a
   calibration that has vignetting and alignment warps (all four steps);
 * encoding the band: JPEG q90 (across hosts) and rgb8 (one host);
 * the service from source to publish: read a JPEG frame from disk (as
@@ -32,7 +32,7 @@ from services.camera.sources import Grabbed, ImageSource, SourceOptions
 from services.camera.stitch import BandGeometry, FisheyeStitcher, render_dual_fisheye
 from services.camera.synthetic import SyntheticBand
 
-INPUTS = ((3008, 1504), (1472, 736))
+INPUTS = ((3008, 1504), (2176, 1088), (1472, 736))
 SERVICE_INPUTS = ((3008, 1504), (2176, 1088))
 
 
