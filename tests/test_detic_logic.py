@@ -288,6 +288,10 @@ def test_settings_defaults_are_the_papers():
         ({"score_threshold": 1.5}, "score_threshold"),
         ({"tile_overlap": 0.95}, "tile_overlap"),
         ({"max_detections": 0}, "max_detections"),
+        ({"vocabulary": "/no/such/names.txt"}, "vocabulary"),
+        ({"detector_model": "/no/such/owlvit"}, "detector_model"),
+        ({"sbert_model": "./no-such-sbert"}, "sbert_model"),
+        ({"detic_weights": "/no/such/detic.pth"}, "detic_weights"),
     ],
 )
 def test_settings_reject_what_they_cannot_use_and_name_the_field(changes, field):

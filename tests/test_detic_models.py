@@ -241,12 +241,14 @@ def test_scorer_scores_a_band_and_declines_a_tiny_one(scorer, band):
 
 
 def test_missing_models_fail_at_start_with_how_to_provide_them(tmp_path, tiny_owlvit):
+    empty = tmp_path / "empty"
+    empty.mkdir()  # a folder that is there but holds no model (a missing one is refused by Settings)
     with pytest.raises(ModelUnavailable, match="--detector-model DIR"):
-        build_scorer(Settings(detector_model=str(tmp_path / "no-such-model"), device="cpu"))
+        build_scorer(Settings(detector_model=str(empty), device="cpu"))
     from huggingface_hub import try_to_load_from_cache
 
     if not isinstance(try_to_load_from_cache("google/owlvit-base-patch32", "config.json"), str):
         with pytest.raises(ModelUnavailable, match="google/owlvit-base-patch32"):  # HF_HUB_OFFLINE=1, not cached
             build_scorer(Settings(device="cpu"))
     with pytest.raises(ModelUnavailable, match="--sbert-model DIR"):
-        build_scorer(Settings(detector_model=str(tiny_owlvit), sbert_model=str(tmp_path / "no-sbert"), device="cpu"))
+        build_scorer(Settings(detector_model=str(tiny_owlvit), sbert_model=str(empty), device="cpu"))

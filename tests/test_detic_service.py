@@ -11,6 +11,8 @@ start with a message that says how to provide the model.
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
 import time
 
 import msgpack
@@ -25,7 +27,7 @@ from common.bus import Traffic  # noqa: E402
 from common.messages import Detections, Frame, Instruction, Scores  # noqa: E402
 from services.detic.offline import save_random_owlvit  # noqa: E402
 from services.detic.vocabulary import lvis_v1  # noqa: E402
-from tests.helpers import LineReader, Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
+from tests.helpers import LineReader, Proc, endpoint, free_port, put_until, router_bus, wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.models, pytest.mark.slow]
 
@@ -170,12 +172,21 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
 
 @pytest.mark.timeout(180)
 async def test_a_model_it_cannot_load_ends_the_service_at_start_with_how_to_provide_it(tmp_path):
+    # A local folder that is not there is refused with the settings, before any bus is reached.
+    missing = subprocess.run(
+        [sys.executable, "-m", "services.detic", "--detector-model", str(tmp_path / "no-such-model"), "--connect", endpoint(free_port())],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert missing.returncode == 2 and "detector_model: no such folder" in missing.stderr
+    # A folder without a model: the load fails, and the service says how to provide one.
+    empty = tmp_path / "empty-model"
+    empty.mkdir()
     port = free_port()
     async with router_bus(port):
         proc = Proc.service(
             "detic",
             port,
-            "--detector-model", str(tmp_path / "no-such-model"),
+            "--detector-model", str(empty),
             "--device", "cpu",
             env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
         )  # fmt: skip

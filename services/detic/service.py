@@ -31,6 +31,7 @@ import asyncio
 import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -102,6 +103,20 @@ class Settings(_Base):
             raise SettingsError(f"device: {self.device!r} is not one of auto, cpu, mps, cuda, cuda:N")
         if self.text_prompt and self.text_prompt.count("{}") != 1:
             raise SettingsError(f"text_prompt: {self.text_prompt!r} must hold exactly one {{}} for the class name")
+        # Local files are checked here, at start and before the bus connects; hub names only when loading.
+        for name in ("vocabulary", "detic_config", "detic_weights"):
+            value = getattr(self, name)
+            if value and not Path(value).expanduser().is_file():
+                raise SettingsError(f"{name}: no such file: {value}")
+        for name in ("detector_model", "sbert_model", "detic_root"):
+            value = getattr(self, name)
+            if _looks_local(value) and not Path(value).expanduser().exists():
+                raise SettingsError(f"{name}: no such folder: {value}")
+
+
+def _looks_local(value: str) -> bool:
+    """A path rather than a hub name ('org/model' is a hub name)."""
+    return value.startswith(("/", "./", "../", "~")) or (value != "" and len(Path(value).parts) > 2)
 
 
 def band_problem(band: np.ndarray, n_split: int) -> str | None:
