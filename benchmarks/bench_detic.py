@@ -83,29 +83,15 @@ def run(quick: bool) -> list[Row]:
         rows.append(
             Row(f"owlvit {size}: build + 1203 text embeddings", load_s, "s", f"{where}; once at start, single run")
         )
-        image_processor = processor.image_processor
-
-        def preprocess() -> torch.Tensor:
-            tiles = crop_tiles(band, layout)
-            return image_processor(
-                images=tiles, return_tensors="pt", input_data_format="channels_last", device=device
-            )["pixel_values"].to(device)
-
-        t = median_time_s(preprocess, repeats=max(repeats, 5), warmup=1)
+        t = median_time_s(lambda: detector.preprocess(crop_tiles(band, layout)), repeats=max(repeats, 5), warmup=1)
         note = f"{where}; {layout.count} windows -> {side}²"
         rows.append(Row(f"owlvit {size}: tiling + preprocess", t * 1e3, "ms", note))
 
-        pixels = preprocess()
-        queries = detector._queries
-        net = detector._model
+        pixels = detector.preprocess(crop_tiles(band, layout))
 
         def forward() -> None:
             with torch.inference_mode():
-                feature_map, _ = net.image_embedder(pixel_values=pixels)
-                b, h, w, d = feature_map.shape
-                feats = feature_map.reshape(b, h * w, d)
-                net.class_predictor(feats, queries.expand(b, -1, -1))
-                net.box_predictor(feats, feature_map)
+                detector.forward(pixels)
             if device.startswith("cuda"):
                 torch.cuda.synchronize()
 
@@ -122,7 +108,7 @@ def run(quick: bool) -> list[Row]:
         t = median_time_s(detect, repeats=repeats, warmup=1)
         note = f"{where}; threshold 0.1, NMS 0.5, max 100; random weights: {count[0]} boxes kept"
         rows.append(Row(f"owlvit {size}: detect() on the band", t * 1e3, "ms", note))
-        del detector, model, net, queries
+        del detector, model
 
     rng = np.random.default_rng(1)
     labels, boxes = _boxes(40, rng)

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any, AsyncIterator, Callable, Generic, Iterable, TypeVar
 
-from common.clock import Clock, SystemClock
+from common.clock import Backoff, Clock, SystemClock
 from common.keys import Keys, key_matches
 from common.log import RateLimitedLog
 from common.messages import Message, MessageError
@@ -454,7 +454,7 @@ class ZenohBus(Bus):
         """
         import zenoh
 
-        delay = 0.25
+        backoff = Backoff(0.25, 5.0)
         while True:
             try:
                 # zenoh.open connects over the network: keep it off the loop.
@@ -465,9 +465,9 @@ class ZenohBus(Bus):
                     raise BusUnavailable(
                         f"cannot reach zenoh at {self._describe} ({exc}); is `reflexnav up` (or a zenoh router) running?"
                     ) from None
+                delay = backoff.next()
                 log.warning("waiting for zenoh", extra={"fields": {"at": self._describe, "retry_s": delay}})
                 await asyncio.sleep(delay)
-                delay = min(delay * 2, 5.0)
 
     async def _close(self) -> None:
         if self.session is not None:

@@ -1,8 +1,11 @@
-"""Injectable clocks: the real one and a fake one for tests.
+"""Injectable clocks (the real one and a fake one for tests), and pacing on them.
 
 Code that stamps, waits or measures age takes a :class:`Clock` so that tests
 can drive time by hand. ``time_ns`` is wall time (the ``stamp_ns`` of
-messages), ``monotonic_ns`` is for intervals and rates.
+messages), ``monotonic_ns`` is for intervals and rates. :func:`ticks` is a
+fixed-rate loop (fusion, the base), :class:`RateCap` an upper bound on the
+rate of a loop driven by its input (the camera, the scorers), and
+:class:`Backoff` the delays between retries (the bus, the camera device).
 """
 
 from __future__ import annotations
@@ -79,3 +82,42 @@ async def ticks(rate_hz: float, clock: Clock) -> AsyncIterator[int]:
         now = clock.monotonic_ns()
         index = max(index + 1, (now - start) // period_ns + 1)
         await clock.sleep((start + index * period_ns - now) / 1e9)
+
+
+class Backoff:
+    """Retry delays: ``initial_s``, doubling up to ``max_s``; ``reset`` after a success."""
+
+    def __init__(self, initial_s: float = 0.25, max_s: float = 5.0) -> None:
+        self.initial_s, self.max_s = min(initial_s, max_s), max_s
+        self._next = self.initial_s
+
+    def next(self) -> float:
+        delay = self._next
+        self._next = min(self._next * 2, self.max_s)
+        return delay
+
+    def reset(self) -> None:
+        self._next = self.initial_s
+
+
+class RateCap:
+    """At most ``rate_hz`` passes a second: :meth:`wait` sleeps out the rest of the period.
+
+    Unlike :func:`ticks` it never waits for a tick when the caller is already
+    late (the caller waits on its own input first, a frame or a score), so a
+    pass starts at once when the last one began a period or more ago.
+    """
+
+    def __init__(self, rate_hz: float, clock: Clock) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.clock = clock
+        self.period_ns = int(1e9 / rate_hz)
+        self._last_ns: int | None = None
+
+    async def wait(self) -> None:
+        """Return when the period since the previous :meth:`wait` returned is over; marks this pass's start."""
+        now = self.clock.monotonic_ns()
+        if self._last_ns is not None and now - self._last_ns < self.period_ns:
+            await self.clock.sleep((self.period_ns - (now - self._last_ns)) / 1e9)
+        self._last_ns = self.clock.monotonic_ns()

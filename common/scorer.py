@@ -33,6 +33,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from common.bus import Bus, Received
+from common.clock import RateCap
 from common.instruction import CurrentInstruction
 from common.keys import CMD_INSTRUCTION, FRAMES_EQUIRECT, Keys
 from common.log import RateLimitedLog
@@ -105,14 +106,10 @@ async def run_scorer(
     """
     loop = _Scorer(bus, model, scores_key, detections_key, n_split, log, stats if stats is not None else ScorerStats())
     frames = bus.subscribe_latest(bus.keys.frames_equirect, Frame.decode)
-    min_period_ns = int(1e9 / max_rate_hz)
-    last_start = None
+    cap = RateCap(max_rate_hz, bus.clock)
     while True:
         first = await frames.next()  # wait for something new (this marks it seen) ...
-        now = bus.clock.monotonic_ns()
-        if last_start is not None and now - last_start < min_period_ns:
-            await bus.clock.sleep((min_period_ns - (now - last_start)) / 1e9)
-        last_start = bus.clock.monotonic_ns()
+        await cap.wait()
         # ... then take the newest frame of every robot, the first one's included
         batch = {first.key: first}
         batch.update((got.key, got) for got in frames.take_unseen())

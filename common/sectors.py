@@ -73,9 +73,22 @@ def sector_columns(width: int, n_split: int, overlap: float = 0.25) -> list[np.n
     return out
 
 
-def crop_sectors(band: np.ndarray, n_split: int, overlap: float = 0.25) -> list[np.ndarray]:
-    """Crops of an HxWxC band, one per sector (contiguous copies; wrap-around ones joined)."""
-    return [np.ascontiguousarray(band[:, cols]) for cols in sector_columns(band.shape[1], n_split, overlap)]
+def take_columns(band: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``band[:, cols]`` for columns taken modulo W: a view when they are one run, else a joined copy."""
+    first, count = int(cols[0]), len(cols)
+    if first + count <= band.shape[1] and int(cols[-1]) == first + count - 1:
+        return band[:, first : first + count]
+    return band[:, cols]
+
+
+def crop_sectors(band: np.ndarray, n_split: int, overlap: float = 0.25, *, copy: bool = True) -> list[np.ndarray]:
+    """Crops of an HxWxC band, one per sector; wrap-around ones are joined.
+
+    With ``copy`` every crop is a contiguous array of its own; without, a
+    sector that does not wrap is a view of the band (no copy).
+    """
+    crops = [take_columns(band, cols) for cols in sector_columns(band.shape[1], n_split, overlap)]
+    return [np.ascontiguousarray(c) for c in crops] if copy else crops
 
 
 def normalize(similarity: np.ndarray) -> np.ndarray:

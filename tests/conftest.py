@@ -31,3 +31,19 @@ def torch_one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def tiny_clip(tmp_path_factory):
+    """A tiny random open_clip model written to disk as a user's weights would be (services.clip.offline)."""
+    from services.clip.offline import save_random_clip
+
+    return save_random_clip(tmp_path_factory.mktemp("clip-tiny"), "tiny-clip", seed=0)
+
+
+@pytest.fixture(scope="session")
+def tiny_owlvit(tmp_path_factory):
+    """A tiny random OWL-ViT saved as a model folder (services.detic.offline)."""
+    from services.detic.offline import save_random_owlvit
+
+    return save_random_owlvit(tmp_path_factory.mktemp("owlvit-tiny"), "tiny", seed=0)

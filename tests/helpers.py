@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import os
 import signal
 import socket
@@ -12,10 +13,13 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import AsyncIterator, Awaitable, Callable, Sequence
+from typing import Any, AsyncIterator, Awaitable, Callable, Sequence
 
-from common.bus import MemoryBus, MemoryNetwork, ZenohBus
+import numpy as np
+
+from common.bus import Bus, MemoryBus, MemoryNetwork, Traffic, ZenohBus
 from common.keys import Keys
+from common.messages import Frame, Instruction, Scores
 from common.zconfig import BusOptions, loopback_options, zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -177,3 +181,64 @@ def processes_with(marker: str) -> list[int]:
         if marker in cmdline and state != "Z":
             pids.append(int(entry.name))
     return pids
+
+
+# -- scorer tests (CLIP and Detic) -----------------------------------------------------------
+
+
+def band_frame(seq: int, width: int = 2000, height: int = 500, encoding: str = "rgb8") -> Frame:
+    """A band of random pixels (seeded by ``seq``), as the camera would publish it."""
+    image = np.random.default_rng(seq).integers(0, 255, (height, width, 3), dtype=np.uint8)
+    return Frame.from_image(image, seq=seq, stamp_ns=time.time_ns(), encoding=encoding, source="test")
+
+
+async def score_from(scores: Any, wanted_seq: int) -> Scores:
+    """The next score for a frame at or after ``wanted_seq`` (earlier ones are skipped)."""
+    while True:
+        got = await scores.next()
+        if got.msg.frame_seq >= wanted_seq:
+            return got.msg
+
+
+async def hold_instruction(bus: Bus, instruction: Instruction, timeout: float = 20.0) -> None:
+    """Send ``instruction`` and return once a holder answers queries with it (the service holds it)."""
+    key = bus.keys.cmd_instruction
+    bus.put(key, instruction, Traffic.CONTROL)
+    deadline = time.monotonic() + timeout
+    while True:
+        held = await bus.query(key, Instruction.decode, timeout_s=1.0)
+        if any(r.msg.id == instruction.id for r in held):
+            return
+        assert time.monotonic() < deadline, f"the service never took instruction {instruction.id}"
+
+
+async def stop_and_check(proc: "Proc", out: "LineReader") -> None:
+    """Stop a service and check it exited cleanly; its log is printed (pytest shows it on failure)."""
+    proc.stop()
+    await wait_for(lambda: not proc.alive(), 10.0, "the service stopped")
+    print(out.text()[-5000:])
+    assert proc.popen.returncode == 0, out.text()[-3000:]
+
+
+@contextlib.asynccontextmanager
+async def scorer_loop(
+    model: Any, scores_key: str, *, n_split: int = 8, namespace: str = "", max_rate_hz: float = 1000.0, depth: int = 64
+) -> AsyncIterator[tuple[MemoryBus, Any, Any]]:
+    """``run_scorer`` on an in-memory bus, and a second bus for the test; yields (bus, scores, stats)."""
+    from common.scorer import ScorerStats, run_scorer
+
+    net = MemoryNetwork()
+    async with MemoryBus(net, keys=Keys(namespace)) as service_bus, MemoryBus(net, keys=Keys(namespace)) as bus:
+        stats = ScorerStats()
+        scores = bus.subscribe_queued(bus.keys.key(scores_key), Scores.decode, depth=depth)
+        task = asyncio.create_task(
+            run_scorer(service_bus, model, scores_key=scores_key, n_split=n_split, max_rate_hz=max_rate_hz,
+                       log=logging.getLogger("test.scorer"), stats=stats)
+        )  # fmt: skip
+        await asyncio.sleep(0)  # let it subscribe
+        try:
+            yield bus, scores, stats
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task  # a loop that crashed raises here and fails the test

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from common.clock import Backoff
 from services.camera.sources import (
-    Backoff,
     Grabber,
     ImageSource,
     SourceEnded,
@@ -123,13 +123,6 @@ def test_missing_device_is_a_clear_error():
         src.open()
     with pytest.raises(SourceError, match="/dev/video97"):
         UvcSource("97", OPTS).open()
-
-
-def test_backoff_doubles_to_its_cap_and_resets():
-    b = Backoff(0.25, 1.0)
-    assert [b.next() for _ in range(5)] == [0.25, 0.5, 1.0, 1.0, 1.0]
-    b.reset()
-    assert b.next() == 0.25
 
 
 class FlakyDevice:

@@ -10,8 +10,6 @@ is tested in ``test_clip_model.py``.
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import logging
 import math
 import threading
 import time
@@ -19,15 +17,16 @@ import time
 import numpy as np
 import pytest
 
-from common.bus import MemoryBus, MemoryNetwork, Traffic
+from common.bus import Traffic
 from common.keys import SCORES_CLIP, Keys
 from common.messages import Frame, Instruction, Scores
-from common.scorer import ScorerStats, SectorResult, run_scorer
-from common.sectors import column_yaw, sector_columns, sector_yaws, wrap_angle
+from common.scorer import SectorResult
+from common.sectors import column_yaw, crop_sectors, sector_columns, sector_yaws, wrap_angle
 from common.settings import SettingsError
-from services.clip.crops import fit_bands, fit_crop, sector_views
+from services.clip.crops import fit_bands, fit_crop
 from services.clip.loader import OFFLINE_HINT, ModelLoadError, resolve_weights
 from services.clip.service import Settings
+from tests.helpers import scorer_loop
 
 W, H, N = 2000, 500, 8
 FILL = (123, 117, 104)  # the pad colour ClipSectorModel uses (OpenAI CLIP's mean)
@@ -64,7 +63,7 @@ def ramp_band(width: int = W, height: int = H) -> np.ndarray:
 @pytest.mark.parametrize("n, overlap", [(8, 0.25), (8, 0.0), (3, 0.25), (16, 0.5), (5, 1.0)])
 def test_each_crop_holds_exactly_its_sector_columns_including_the_wrap_around(n, overlap):
     band = column_band()
-    crops = sector_views(band, n, overlap)
+    crops = crop_sectors(band, n, overlap, copy=False)
     assert len(crops) == n
     for i, crop in enumerate(crops):
         assert crop.shape[0] == band.shape[0]  # every row of the band
@@ -73,7 +72,7 @@ def test_each_crop_holds_exactly_its_sector_columns_including_the_wrap_around(n,
 
 def test_default_geometry_wraps_sectors_zero_and_last_and_views_the_others():
     band = column_band()
-    crops = sector_views(band, N, 0.25)
+    crops = crop_sectors(band, N, 0.25, copy=False)
     assert columns_of(crops[0]) == list(range(1938, 2000)) + list(range(0, 313))  # behind, left of the seam
     assert columns_of(crops[7]) == list(range(1688, 2000)) + list(range(0, 63))
     assert columns_of(crops[4]) == list(range(938, 1313))
@@ -96,7 +95,7 @@ def test_sector_yaws_follow_the_design_and_each_crop_is_centred_on_its_yaw(n):
 @pytest.mark.parametrize("n, overlap", [(1, 0.25), (1, 0.5), (2, 0.75), (3, 1.5)])
 def test_a_sector_wider_than_the_band_is_the_whole_circle_centred_on_its_yaw(n, overlap):
     band = column_band()
-    for i, (crop, yaw) in enumerate(zip(sector_views(band, n, overlap), sector_yaws(n))):
+    for i, (crop, yaw) in enumerate(zip(crop_sectors(band, n, overlap, copy=False), sector_yaws(n))):
         cols = columns_of(crop)
         assert sorted(cols) == list(range(W))  # every column once
         assert abs(wrap_angle(column_yaw(cols[W // 2] - 0.5, W) - yaw)) < 2 * math.pi / W * 1.01, f"sector {i}"
@@ -106,7 +105,7 @@ def test_a_sector_wider_than_the_band_is_the_whole_circle_centred_on_its_yaw(n, 
 
 
 def test_squash_keeps_every_row_top_to_bottom():
-    crop = sector_views(ramp_band(), N, 0.25)[3]  # 375 x 500, taller than wide
+    crop = crop_sectors(ramp_band(), N, 0.25, copy=False)[3]  # 375 x 500, taller than wide
     out = fit_crop(crop, (224, 224), "squash", FILL)
     assert out.shape == (224, 224, 3)
     # Output row r is the area average of input rows [r·500/224, (r+1)·500/224): the whole height, in order.
@@ -118,7 +117,7 @@ def test_squash_keeps_every_row_top_to_bottom():
 
 
 def test_pad_keeps_every_row_and_the_aspect_ratio_on_the_fill_colour():
-    crop = sector_views(ramp_band(), N, 0.25)[3]
+    crop = crop_sectors(ramp_band(), N, 0.25, copy=False)[3]
     out = fit_crop(crop, (224, 224), "pad", FILL)
     # 375 x 500 scaled by 224/500: 168 x 224, centred; full height, bars left and right.
     left, right = (224 - 168) // 2, (224 - 168) // 2 + 168
@@ -135,7 +134,7 @@ def test_pad_keeps_every_row_and_the_aspect_ratio_on_the_fill_colour():
 def test_fitting_averages_the_rows_it_shrinks_without_aliasing(n, mode):
     band = np.zeros((H, W, 3), np.uint8)
     band[::2] = 255  # the finest row pattern there is: must average to grey, not alias to stripes
-    crop = sector_views(band, n, 0.25)[1]
+    crop = crop_sectors(band, n, 0.25, copy=False)[1]
     out = fit_crop(crop, (224, 224), mode, FILL)
     content = out if mode == "squash" else out[:, (224 - round(crop.shape[1] * 224 / H)) // 2 :][:, :2]
     assert 100 <= content[:, :, 0].min() and content[:, :, 0].max() <= 155
@@ -280,33 +279,13 @@ def instruction(id_: int, text: str) -> Instruction:
     return Instruction(id=id_, text=text, stamp_ns=time.time_ns())
 
 
-@contextlib.asynccontextmanager
-async def scorer_loop(model, n_split: int = N, namespace: str = ""):
-    """run_scorer on one in-memory bus (the service's), a second one for the test; yields (bus, scores, stats)."""
-    net = MemoryNetwork()
-    async with MemoryBus(net, keys=Keys(namespace)) as service_bus, MemoryBus(net, keys=Keys(namespace)) as bus:
-        stats = ScorerStats()
-        scores = bus.subscribe_queued(bus.keys.scores_clip, Scores.decode, depth=64)
-        task = asyncio.create_task(
-            run_scorer(service_bus, model, scores_key=SCORES_CLIP, n_split=n_split, max_rate_hz=1000.0,
-                       log=logging.getLogger("test.clip"), stats=stats)
-        )  # fmt: skip
-        await asyncio.sleep(0)  # let it subscribe
-        try:
-            yield bus, scores, stats
-        finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task  # a loop that crashed raises here and fails the test
-
-
 async def score_of(bus, scores, f: Frame, timeout: float = 5.0) -> Scores:
     bus.put(bus.keys.frames_equirect, f)
     return (await scores.next(timeout)).msg
 
 
 async def test_all_equal_similarities_mean_no_preference():
-    async with scorer_loop(Scripted([0.25] * N)) as (bus, scores, _):
+    async with scorer_loop(Scripted([0.25] * N), SCORES_CLIP) as (bus, scores, _):
         bus.put(bus.keys.cmd_instruction, instruction(1, "go to the kitchen"), Traffic.CONTROL)
         s = await score_of(bus, scores, frame(1))
         assert s.normalized == (1.0,) * N and s.similarity == (0.25,) * N
@@ -315,11 +294,11 @@ async def test_all_equal_similarities_mean_no_preference():
 
 
 async def test_spread_normalises_to_the_papers_range_and_one_sector_is_no_preference():
-    async with scorer_loop(Scripted([0.2, 0.4, 0.3, 0.2, 0.2, 0.2, 0.2, 0.2])) as (bus, scores, _):
+    async with scorer_loop(Scripted([0.2, 0.4, 0.3, 0.2, 0.2, 0.2, 0.2, 0.2]), SCORES_CLIP) as (bus, scores, _):
         bus.put(bus.keys.cmd_instruction, instruction(1, "go"), Traffic.CONTROL)
         s = await score_of(bus, scores, frame(1))
         assert np.allclose(s.normalized, [0.1, 1.0, 0.55, 0.1, 0.1, 0.1, 0.1, 0.1])
-    async with scorer_loop(Scripted([0.31]), n_split=1) as (bus, scores, _):
+    async with scorer_loop(Scripted([0.31]), SCORES_CLIP, n_split=1) as (bus, scores, _):
         bus.put(bus.keys.cmd_instruction, instruction(1, "go"), Traffic.CONTROL)
         s = await score_of(bus, scores, frame(1))
         assert s.normalized == (1.0,) and s.sector_yaw_rad == (0.0,) and s.similarity == (0.31,)
@@ -330,7 +309,7 @@ async def test_nan_inf_wrong_count_and_a_raising_model_are_not_published_and_the
     inf = [float("inf")] + [0.1] * (N - 1)
     good = [0.1 * i for i in range(N)]
     model = Scripted(nan, inf, [0.1] * (N - 1), RuntimeError("CUDA out of memory"), good)
-    async with scorer_loop(model) as (bus, scores, stats):
+    async with scorer_loop(model, SCORES_CLIP) as (bus, scores, stats):
         bus.put(bus.keys.cmd_instruction, instruction(1, "go"), Traffic.CONTROL)
         for seq in (1, 2, 3, 4):
             bus.put(bus.keys.frames_equirect, frame(seq))
@@ -342,7 +321,7 @@ async def test_nan_inf_wrong_count_and_a_raising_model_are_not_published_and_the
 
 async def test_empty_instruction_stops_that_robot_and_a_new_one_scores_again():
     model = Scripted([0.1 * i for i in range(N)])
-    async with scorer_loop(model, namespace="*") as (bus, _, stats):
+    async with scorer_loop(model, SCORES_CLIP, namespace="*") as (bus, _, stats):
         r1 = bus.subscribe_queued("r1/scores/clip", Scores.decode, depth=16)
         r2 = bus.subscribe_queued("r2/scores/clip", Scores.decode, depth=16)
         bus.put("r1/cmd/instruction", instruction(1, "go to the door"), Traffic.CONTROL)
@@ -362,7 +341,7 @@ async def test_empty_instruction_stops_that_robot_and_a_new_one_scores_again():
 async def test_a_new_instruction_drops_the_result_in_flight_and_is_used_from_the_next_frame():
     gate = threading.Event()
     model = Scripted([0.1 * i for i in range(N)], gate=gate)
-    async with scorer_loop(model) as (bus, scores, stats):
+    async with scorer_loop(model, SCORES_CLIP) as (bus, scores, stats):
         bus.put(bus.keys.cmd_instruction, instruction(1, "go to the door"), Traffic.CONTROL)
         bus.put(bus.keys.frames_equirect, frame(1))
         await asyncio.to_thread(model.entered.wait, 5.0)  # frame 1 is being scored for instruction 1 ...
@@ -376,7 +355,7 @@ async def test_a_new_instruction_drops_the_result_in_flight_and_is_used_from_the
 
 async def test_one_process_serves_every_robot_under_its_own_namespace():
     model = Scripted([0.1 * i for i in range(N)])
-    async with scorer_loop(model, namespace="*") as (bus, _, stats):
+    async with scorer_loop(model, SCORES_CLIP, namespace="*") as (bus, _, stats):
         got: dict[str, list[Scores]] = {"r1": [], "r2": [], "r3": []}
         subs = {ns: bus.subscribe_queued(Keys(ns).scores_clip, Scores.decode, depth=16) for ns in got}
         bus.put("r1/cmd/instruction", instruction(5, "go to the kitchen"), Traffic.CONTROL)

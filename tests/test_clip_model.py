@@ -13,7 +13,6 @@ expected meanings. Nothing is fetched from a hub.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import time
 
@@ -23,39 +22,32 @@ import pytest
 torch = pytest.importorskip("torch")
 open_clip = pytest.importorskip("open_clip")
 
-from common.bus import MemoryBus, MemoryNetwork, Traffic  # noqa: E402
+from common.bus import MemoryBus, Traffic  # noqa: E402
 from common.keys import SCORES_CLIP  # noqa: E402
-from common.messages import Frame, Instruction, Scores  # noqa: E402
-from common.scorer import ScorerStats, run_scorer  # noqa: E402
+from common.messages import Frame, Instruction  # noqa: E402
 from common.service import build_parser  # noqa: E402
 from services.clip import service  # noqa: E402
 from services.clip.loader import ModelLoadError, load_open_clip  # noqa: E402
 from services.clip.model import ClipSectorModel  # noqa: E402
-from services.clip.offline import save_random_clip  # noqa: E402
 from services.clip.service import Settings, load_model  # noqa: E402
+from tests.helpers import scorer_loop  # noqa: E402
 
 pytestmark = [pytest.mark.models, pytest.mark.usefixtures("torch_one_thread")]
 
 W, H, N = 2000, 500, 8
 
 
-
-@pytest.fixture(scope="module")
-def saved(tmp_path_factory):
-    return save_random_clip(tmp_path_factory.mktemp("clip-tiny"), "tiny-clip", seed=0)
-
-
-def tiny_settings(saved, **changes) -> Settings:
+def tiny_settings(tiny_clip, **changes) -> Settings:
     base = dict(
-        clip_model=saved.name, clip_model_config=str(saved.config), clip_pretrained=str(saved.checkpoint), device="cpu"
+        clip_model=tiny_clip.name, clip_model_config=str(tiny_clip.config), clip_pretrained=str(tiny_clip.checkpoint), device="cpu"
     )
     return Settings(**{**base, **changes})
 
 
 @pytest.fixture(scope="module")
-def model(saved) -> ClipSectorModel:
+def model(tiny_clip) -> ClipSectorModel:
     """The service's own build (settings -> load_model), from the checkpoint file."""
-    return asyncio.run(load_model(tiny_settings(saved)))
+    return asyncio.run(load_model(tiny_settings(tiny_clip)))
 
 
 def bands(count: int = 2) -> list[np.ndarray]:
@@ -63,8 +55,8 @@ def bands(count: int = 2) -> list[np.ndarray]:
     return [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(count)]
 
 
-def saved_state(saved) -> dict:
-    return torch.load(saved.checkpoint, weights_only=True)
+def saved_state(tiny_clip) -> dict:
+    return torch.load(tiny_clip.checkpoint, weights_only=True)
 
 
 def same_weights(module, state) -> bool:
@@ -75,34 +67,34 @@ def same_weights(module, state) -> bool:
 # -- loading ------------------------------------------------------------------------------
 
 
-async def test_checkpoint_file_loads_back_through_the_command_line_flags(saved):
+async def test_checkpoint_file_loads_back_through_the_command_line_flags(tiny_clip):
     parser = build_parser("clip", Settings, None)
     args = parser.parse_args(
-        ["--clip-model", saved.name, "--clip-model-config", str(saved.config),
-         "--clip-pretrained", str(saved.checkpoint), "--device", "cpu", "--n-split", "4"]
+        ["--clip-model", tiny_clip.name, "--clip-model-config", str(tiny_clip.config),
+         "--clip-pretrained", str(tiny_clip.checkpoint), "--device", "cpu", "--n-split", "4"]
     )  # fmt: skip
     settings = Settings.from_args(args, env={}, env_prefix="REFLEXNAV_CLIP_")
     m = await load_model(settings)
-    assert same_weights(m.model, saved_state(saved))
+    assert same_weights(m.model, saved_state(tiny_clip))
     assert m.name == "open_clip:tiny-clip/tiny-clip.pt" and m.n_split == 4 and m.fit == "squash"
     assert m.input_hw == (32, 32) and m.context_length == 16
     assert m.device.type == "cpu" and m.dtype == torch.float32  # precision auto: fp32 on the CPU
     assert not m.model.training
 
 
-async def test_hub_style_folder_loads_with_its_own_config_and_weights(saved):
-    m = await load_model(Settings(clip_pretrained=str(saved.hub_folder), device="cpu", fit="pad"))
-    assert same_weights(m.model, saved_state(saved))
+async def test_hub_style_folder_loads_with_its_own_config_and_weights(tiny_clip):
+    m = await load_model(Settings(clip_pretrained=str(tiny_clip.hub_folder), device="cpu", fit="pad"))
+    assert same_weights(m.model, saved_state(tiny_clip))
     assert m.name == "open_clip:local-dir/tiny-clip-hub" and m.input_hw == (32, 32) and m.fit == "pad"
     m.prepare("go to the kitchen")
     assert np.isfinite(m.score(bands(1))[0].similarity).all()
 
 
-def test_random_weights_say_so(saved, caplog):
+def test_random_weights_say_so(tiny_clip, caplog):
     with caplog.at_level(logging.WARNING, logger="clip.loader"):
-        loaded = load_open_clip(saved.name, "random", model_config=str(saved.config), device="cpu")
+        loaded = load_open_clip(tiny_clip.name, "random", model_config=str(tiny_clip.config), device="cpu")
     assert loaded.name == "open_clip:tiny-clip/random" and "random weights" in caplog.text
-    assert not same_weights(loaded.model, saved_state(saved))
+    assert not same_weights(loaded.model, saved_state(tiny_clip))
 
 
 # -- scoring ------------------------------------------------------------------------------
@@ -185,43 +177,30 @@ def test_long_instruction_is_truncated_with_a_warning_not_an_exception(model, ca
     assert np.abs(s_long - s_kept).max() < 1e-6
 
 
-async def test_a_model_that_computes_nan_is_not_published_and_the_next_frame_is(saved):
+async def test_a_model_that_computes_nan_is_not_published_and_the_next_frame_is(tiny_clip):
     """The real tiny model with a NaN in its image projection, through the scorer loop."""
-    m = await load_model(tiny_settings(saved))
+    m = await load_model(tiny_settings(tiny_clip))
     proj = m.model.visual.proj
     kept = proj.detach().clone()
-    net = MemoryNetwork()
-    async with MemoryBus(net) as service_bus, MemoryBus(net) as bus:
-        stats = ScorerStats()
-        scores = bus.subscribe_queued(bus.keys.scores_clip, Scores.decode, depth=8)
-        task = asyncio.create_task(
-            run_scorer(service_bus, m, scores_key=SCORES_CLIP, n_split=N, max_rate_hz=100.0,
-                       log=logging.getLogger("test.clip"), stats=stats)
-        )  # fmt: skip
-        try:
-            await asyncio.sleep(0)
-            bus.put(bus.keys.cmd_instruction, Instruction(id=1, text="go", stamp_ns=time.time_ns()), Traffic.CONTROL)
-            with torch.no_grad():
-                proj[0, 0] = float("nan")
-            bus.put(bus.keys.frames_equirect, Frame.from_image(bands(1)[0], seq=1, stamp_ns=time.time_ns()))
-            deadline = time.monotonic() + 10.0
-            while stats.rejected < 1:
-                assert time.monotonic() < deadline, "the NaN result was never rejected"
-                await asyncio.sleep(0.01)
-            with torch.no_grad():
-                proj.copy_(kept)
-            bus.put(bus.keys.frames_equirect, Frame.from_image(bands(1)[0], seq=2, stamp_ns=time.time_ns()))
-            got = (await scores.next(10.0)).msg
-            assert got.frame_seq == 2 and stats.published == 1 and stats.rejected == 1
-        finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+    async with scorer_loop(m, SCORES_CLIP, n_split=N, max_rate_hz=100.0, depth=8) as (bus, scores, stats):
+        bus.put(bus.keys.cmd_instruction, Instruction(id=1, text="go", stamp_ns=time.time_ns()), Traffic.CONTROL)
+        with torch.no_grad():
+            proj[0, 0] = float("nan")
+        bus.put(bus.keys.frames_equirect, Frame.from_image(bands(1)[0], seq=1, stamp_ns=time.time_ns()))
+        deadline = time.monotonic() + 10.0
+        while stats.rejected < 1:
+            assert time.monotonic() < deadline, "the NaN result was never rejected"
+            await asyncio.sleep(0.01)
+        with torch.no_grad():
+            proj.copy_(kept)
+        bus.put(bus.keys.frames_equirect, Frame.from_image(bands(1)[0], seq=2, stamp_ns=time.time_ns()))
+        got = (await scores.next(10.0)).msg
+        assert got.frame_seq == 2 and stats.published == 1 and stats.rejected == 1
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-async def test_on_cuda_the_encoders_run_in_half_precision(saved):
-    m = await load_model(tiny_settings(saved, device="cuda"))
+async def test_on_cuda_the_encoders_run_in_half_precision(tiny_clip):
+    m = await load_model(tiny_settings(tiny_clip, device="cuda"))
     assert m.dtype == torch.float16 and next(m.model.visual.parameters()).dtype == torch.float16
     m.prepare("go to the kitchen")
     pixels = m.fit_crops(bands(2)).copy()
@@ -243,7 +222,7 @@ def test_hub_tag_not_cached_offline_fails_saying_how_to_provide_weights(tmp_path
     assert "HF_HUB_OFFLINE=1" in message and "timm/vit_base_patch32_clip_224.openai" in message
 
 
-def test_unknown_tag_unknown_architecture_and_a_corrupt_file_fail_clearly(saved, tmp_path):
+def test_unknown_tag_unknown_architecture_and_a_corrupt_file_fail_clearly(tiny_clip, tmp_path):
     with pytest.raises(ModelLoadError, match="tags: openai, ") as err:
         load_open_clip("ViT-B-32", "no-such-tag", device="cpu")
     assert "--clip-pretrained /path/to" in str(err.value)
@@ -252,7 +231,7 @@ def test_unknown_tag_unknown_architecture_and_a_corrupt_file_fail_clearly(saved,
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
     with pytest.raises(ModelLoadError, match="corrupt.pt") as err:
-        load_open_clip(saved.name, str(corrupt), model_config=str(saved.config), device="cpu")
+        load_open_clip(tiny_clip.name, str(corrupt), model_config=str(tiny_clip.config), device="cpu")
     assert "without network access" in str(err.value)
 
 

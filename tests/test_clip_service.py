@@ -26,8 +26,19 @@ from common.bus import Traffic  # noqa: E402
 from common.keys import Keys  # noqa: E402
 from common.messages import Frame, Instruction, Scores  # noqa: E402
 from common.sectors import sector_yaws  # noqa: E402
-from services.clip.offline import SavedClip, save_random_clip  # noqa: E402
-from tests.helpers import LineReader, Proc, free_port, put_until, router_bus, wait_for  # noqa: E402
+from services.clip.offline import SavedClip  # noqa: E402
+from tests.helpers import (  # noqa: E402
+    LineReader,
+    Proc,
+    band_frame,
+    free_port,
+    hold_instruction,
+    put_until,
+    router_bus,
+    score_from,
+    stop_and_check,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.models, pytest.mark.slow]
 
@@ -36,23 +47,13 @@ START_TIMEOUT_S = 90.0  # torch import and model load on a shared 2-core machine
 OFFLINE = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
 
 
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory) -> SavedClip:
-    import torch
-
-    torch.set_num_threads(1)
-    return save_random_clip(tmp_path_factory.mktemp("clip-tiny"), "tiny-clip", seed=0)
-
-
-def clip_service(port: int, tiny: SavedClip, *extra: str) -> Proc:
+def clip_service(port: int, tiny_clip: SavedClip, *extra: str) -> Proc:
     return Proc.service(
         "clip",
         port,
-        "--clip-model", tiny.name,
-        "--clip-model-config", str(tiny.config),
-        "--clip-pretrained", str(tiny.checkpoint),
+        "--clip-model", tiny_clip.name,
+        "--clip-model-config", str(tiny_clip.config),
+        "--clip-pretrained", str(tiny_clip.checkpoint),
         "--device", "cpu",
         "--cpu-threads", "1",
         "--max-rate-hz", "50",
@@ -61,33 +62,13 @@ def clip_service(port: int, tiny: SavedClip, *extra: str) -> Proc:
     )  # fmt: skip
 
 
-def band_frame(seq: int, width: int = W, height: int = H, encoding: str = "rgb8") -> Frame:
-    image = np.random.default_rng(seq).integers(0, 255, (height, width, 3), dtype=np.uint8)
-    return Frame.from_image(image, seq=seq, stamp_ns=time.time_ns(), encoding=encoding, source="test")
-
-
-async def score_from(scores, wanted_seq: int) -> Scores:
-    """The next score for a frame at or after ``wanted_seq`` (earlier ones are skipped)."""
-    while True:
-        got = await scores.next()
-        if got.msg.frame_seq >= wanted_seq:
-            return got.msg
-
-
-async def stop_and_check(proc: Proc, out: LineReader) -> None:
-    proc.stop()
-    await wait_for(lambda: not proc.alive(), 10.0, "the service stopped")
-    print(out.text()[-5000:])  # shown by pytest when the test fails
-    assert proc.popen.returncode == 0, out.text()[-3000:]
-
-
 @pytest.mark.timeout(240)
-async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny):
+async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_clip):
     port = free_port()
     async with router_bus(port) as bus:
         keys = bus.keys
         scores = bus.subscribe_queued(keys.scores_clip, Scores.decode, depth=256)
-        proc = clip_service(port, tiny)
+        proc = clip_service(port, tiny_clip)
         out = LineReader(proc)
         try:
             seq = 0
@@ -117,16 +98,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny):
             assert out.has("model loaded") and out.has("input=32x32")
 
             # 2. Instruction 2: once the service holds it, every frame after is scored for it.
-            second = Instruction(id=2, text="Find the red sofa", stamp_ns=time.time_ns())
-            bus.put(keys.cmd_instruction, second, Traffic.CONTROL)
-
-            async def service_holds_second() -> bool:
-                held = await bus.query(keys.cmd_instruction, Instruction.decode, timeout_s=1.0)
-                return any(r.msg.id == 2 for r in held)
-
-            deadline = time.monotonic() + 20.0
-            while not await service_holds_second():
-                assert time.monotonic() < deadline, "the service never took instruction 2"
+            await hold_instruction(bus, Instruction(id=2, text="Find the red sofa", stamp_ns=time.time_ns()))
             boundary = seq + 1
 
             async def score_after_boundary() -> Scores:
@@ -163,13 +135,13 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny):
 
 
 @pytest.mark.timeout(240)
-async def test_one_process_answers_every_robot_under_its_own_namespace(tiny):
+async def test_one_process_answers_every_robot_under_its_own_namespace(tiny_clip):
     port = free_port()
     robots = {"r1": Instruction(id=11, text="Go to the kitchen", stamp_ns=time.time_ns()),
               "r2": Instruction(id=22, text="Find the sofa", stamp_ns=time.time_ns())}  # fmt: skip
     async with router_bus(port) as bus:
         subs = {ns: bus.subscribe_queued(Keys(ns).scores_clip, Scores.decode, depth=256) for ns in robots}
-        proc = clip_service(port, tiny, "--namespace", "*")
+        proc = clip_service(port, tiny_clip, "--namespace", "*")
         out = LineReader(proc)
         try:
             sent: dict[str, set[int]] = {ns: set() for ns in robots}
@@ -200,7 +172,7 @@ async def test_one_process_answers_every_robot_under_its_own_namespace(tiny):
 
 
 @pytest.mark.timeout(180)
-async def test_weights_that_are_not_there_end_the_service_with_status_2_and_how_to_provide_them(tiny, tmp_path):
+async def test_weights_that_are_not_there_end_the_service_with_status_2_and_how_to_provide_them(tiny_clip, tmp_path):
     # A local file that does not exist: refused while parsing the settings, before anything loads.
     missing = Proc.service("clip", free_port(), "--clip-pretrained", str(tmp_path / "ViT-B-32.bin"), env=OFFLINE)
     assert missing.wait(60) == 2

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import pytest
 import zenoh
 
-from common.clock import FakeClock, ticks
+from common.clock import Backoff, FakeClock, RateCap, ticks
 from common.keys import Keys, key_matches
 from common.log import RateLimitedLog
 from common.settings import Settings, SettingsError, setting
@@ -133,3 +133,22 @@ def test_rate_limited_log_counts_what_it_suppresses(caplog):
         assert not rl.warning("k", "bad")
         assert rl.warning("other", "bad")
     assert len(caplog.records) == 2
+
+
+def test_backoff_doubles_to_its_cap_and_resets():
+    b = Backoff(0.25, 1.0)
+    assert [b.next() for _ in range(5)] == [0.25, 0.5, 1.0, 1.0, 1.0]
+    b.reset()
+    assert b.next() == 0.25
+
+
+async def test_rate_cap_sleeps_out_the_period_and_never_waits_when_late():
+    clock = FakeClock()
+    cap = RateCap(10.0, clock)
+    starts = []
+    for work_s in (0.0, 0.03, 0.25, 0.0):
+        await cap.wait()
+        starts.append(clock.monotonic_ns() / 1e9)
+        clock.advance(work_s)
+    # 0.1 s apart while early; after the 0.25 s pass the next one starts at once
+    assert starts == pytest.approx([0.0, 0.1, 0.2, 0.45])

@@ -20,7 +20,7 @@ pytest.importorskip("sentence_transformers")
 from common.sectors import normalize  # noqa: E402
 from services.detic.backend import BandDetections, ModelUnavailable  # noqa: E402
 from services.detic.detectors.owlvit import OwlVitDetector  # noqa: E402
-from services.detic.offline import clip_tokenizer, save_random_owlvit  # noqa: E402
+from services.detic.offline import clip_tokenizer  # noqa: E402
 from services.detic.service import Settings, build_scorer, sector_results  # noqa: E402
 from services.detic.tiling import tile_layout  # noqa: E402
 from services.detic.vocabulary import parse_vocabulary  # noqa: E402
@@ -29,12 +29,6 @@ pytestmark = [pytest.mark.models, pytest.mark.usefixtures("torch_one_thread")]
 
 W, H, N = 2000, 500, 8
 KITCHEN = parse_vocabulary("microwave oven\nkettle\nbookcase\nsofa\ntoilet\n", "kitchen")
-
-
-
-@pytest.fixture(scope="module")
-def tiny_owlvit(tmp_path_factory):
-    return save_random_owlvit(tmp_path_factory.mktemp("owlvit-tiny"), "tiny", seed=0)
 
 
 @pytest.fixture(scope="module")

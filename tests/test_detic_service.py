@@ -16,7 +16,6 @@ import sys
 import time
 
 import msgpack
-import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -25,30 +24,26 @@ pytest.importorskip("sentence_transformers")
 
 from common.bus import Traffic  # noqa: E402
 from common.messages import Detections, Frame, Instruction, Scores  # noqa: E402
-from services.detic.offline import save_random_owlvit  # noqa: E402
 from services.detic.vocabulary import lvis_v1  # noqa: E402
-from tests.helpers import LineReader, Proc, endpoint, free_port, put_until, router_bus, wait_for  # noqa: E402
+from tests.helpers import (  # noqa: E402
+    LineReader,
+    Proc,
+    band_frame,
+    endpoint,
+    free_port,
+    hold_instruction,
+    put_until,
+    router_bus,
+    score_from,
+    stop_and_check,
+    wait_for,
+)
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.models, pytest.mark.slow]
 
 W, H = 2000, 500
 START_TIMEOUT_S = 90.0  # imports and model loads on a shared 2-core machine
 STOP_WINDOW_S = 1.5  # how long frames are sent, and no score may come, under the stop instruction
-
-
-
-
-@pytest.fixture(scope="module")
-def tiny_owlvit(tmp_path_factory):
-    import torch
-
-    torch.set_num_threads(1)
-    return save_random_owlvit(tmp_path_factory.mktemp("owlvit-tiny"), "tiny", seed=0)
-
-
-def frame(seq: int, width: int = W, height: int = H) -> Frame:
-    image = np.random.default_rng(seq).integers(0, 255, (height, width, 3), dtype=np.uint8)
-    return Frame.from_image(image, seq=seq, stamp_ns=time.time_ns(), source="test")
 
 
 @pytest.mark.timeout(240)
@@ -74,7 +69,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             def next_frame(**size: int) -> Frame:
                 nonlocal seq
                 seq += 1
-                return frame(seq, **size)
+                return band_frame(seq, **size)
 
             # 1. Instruction 1, then frames until the first score: it names that frame and instruction.
             first = Instruction(id=1, text="Please look at the microwave oven", stamp_ns=time.time_ns())
@@ -97,17 +92,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
                 assert 0.0 <= x0 < W and x0 <= x1 <= x0 + H and 0.0 <= y0 <= y1 <= H
 
             # 2. Instruction 2: once the service holds it, every frame after is scored for it.
-            async def hold(instruction: Instruction) -> None:
-                """Send ``instruction`` and return once the service answers with it (it holds it)."""
-                bus.put(keys.cmd_instruction, instruction, Traffic.CONTROL)
-                deadline = time.monotonic() + 20.0
-                while True:
-                    held = await bus.query(keys.cmd_instruction, Instruction.decode, timeout_s=1.0)
-                    if any(r.msg.id == instruction.id for r in held):
-                        return
-                    assert time.monotonic() < deadline, f"the service never took instruction {instruction.id}"
-
-            await hold(Instruction(id=2, text="Go to the sofa", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=2, text="Go to the sofa", stamp_ns=time.time_ns()))
             boundary = seq + 1
 
             async def score_after_boundary() -> Scores:
@@ -121,7 +106,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             assert s.instruction_id == 2
 
             # 3. The empty instruction means stop: frames that come while it holds are not scored.
-            await hold(Instruction(id=3, text="", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=3, text="", stamp_ns=time.time_ns()))
             stop_from = seq + 1
             window_end = time.monotonic() + STOP_WINDOW_S
             stopped = []
@@ -136,7 +121,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             ]
 
             # ... and the next instruction is scored again, from its first frame on.
-            await hold(Instruction(id=4, text="Find the toilet", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=4, text="Find the toilet", stamp_ns=time.time_ns()))
             boundary = seq + 1
             s = await put_until(lambda: bus.put(keys.frames_equirect, next_frame()), score_after_boundary, 30.0)
             assert s.instruction_id == 4
@@ -150,24 +135,15 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             other = next_frame(width=320, height=80)  # another size, still a band: scored
             bus.put(keys.frames_equirect, other)
 
-            async def score_for(wanted: int) -> Scores:
-                while True:
-                    got = await scores.next()
-                    if got.msg.frame_seq >= wanted:
-                        return got.msg
-
-            s = await asyncio.wait_for(score_for(other.seq), 30.0)
+            s = await asyncio.wait_for(score_from(scores, other.seq), 30.0)
             assert s.frame_seq == other.seq and s.instruction_id == 4
             last = await put_until(
-                lambda: bus.put(keys.frames_equirect, next_frame()), lambda: score_for(other.seq + 1), 30.0
+                lambda: bus.put(keys.frames_equirect, next_frame()), lambda: score_from(scores, other.seq + 1), 30.0
             )
             assert last.instruction_id == 4 and proc.alive()
             assert out.has("dropped invalid payload")
         finally:
-            proc.stop()
-            await wait_for(lambda: not proc.alive(), 10.0, "the service stopped")
-            print(out.text()[-5000:])  # shown by pytest when the test fails
-        assert proc.popen.returncode == 0, out.text()[-3000:]
+            await stop_and_check(proc, out)
 
 
 @pytest.mark.timeout(180)

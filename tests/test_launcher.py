@@ -27,15 +27,11 @@ def reflexnav(*args: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def model_args(tmp_path_factory) -> list[str]:
+def model_args(tiny_clip, tiny_owlvit) -> list[str]:
     """``reflexnav up --args`` giving each scorer a tiny random model saved to disk (no hub here)."""
-    from services.clip.offline import save_random_clip
-    from services.detic.offline import save_random_owlvit
-
-    clip = save_random_clip(tmp_path_factory.mktemp("clip"), "tiny-clip")
-    owlvit = save_random_owlvit(tmp_path_factory.mktemp("owlvit"), "tiny")
+    clip = tiny_clip
     clip_args = f"--clip-model {clip.name} --clip-model-config {clip.config} --clip-pretrained {clip.checkpoint}"
-    detic_args = f"--detector-model {owlvit}"
+    detic_args = f"--detector-model {tiny_owlvit}"
     return ["--args", f"clip={clip_args} --cpu-threads 1 --max-rate-hz 5", "--args", f"detic={detic_args} --max-rate-hz 2"]
 
 

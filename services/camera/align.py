@@ -28,7 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.camera.calibration import IDENTITY_WARP, Calibration, CalibrationError, apply_warp, wrap_angle
+from common.sectors import wrap_angle
+from services.camera.calibration import IDENTITY_WARP, Calibration, CalibrationError, apply_warp
 from services.camera.stitch import sample_lens
 
 MODELS = ("affine", "homography")

@@ -29,7 +29,7 @@ import numpy as np
 
 from services.camera.align import MODELS, REFERENCES, ControlPoints, fit_warps, unwarp
 from services.camera.calibration import LENS_NAMES, Calibration, CalibrationError, fit_vignetting
-from services.camera.stitch import BandGeometry, EquirectResampler, FisheyeStitcher
+from services.camera.stitch import BandGeometry, band_maker
 
 
 class CalibrateError(RuntimeError):
@@ -112,11 +112,7 @@ def cmd_stitch(args: argparse.Namespace) -> int:
     frame = read_frame(args.frame)
     cal = _calibration(args)
     band = BandGeometry(args.width, args.height, None if args.row_start < 0 else args.row_start)
-    size = (frame.shape[1], frame.shape[0])
-    if args.input == "equirect":
-        maker = EquirectResampler(size, band, cal.yaw_offset_rad + args.yaw_offset_rad)
-    else:
-        maker = FisheyeStitcher(cal, size, band, args.yaw_offset_rad)
+    maker = band_maker(args.input, cal, (frame.shape[1], frame.shape[0]), band, args.yaw_offset_rad)
     _write_image(Path(args.out), maker(frame))
     print(f"wrote {args.out} ({band.width}x{band.height}, rows {band.row_start}..{band.row_start + band.height - 1})")  # type: ignore[operator]
     return 0

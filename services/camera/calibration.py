@@ -61,22 +61,10 @@ class CalibrationError(ValueError):
     """A calibration file or value that is not valid; the message names the field."""
 
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Wrap to [−π, π)."""
-    return np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi
-
-
 def directions(yaw: np.ndarray, lat: np.ndarray) -> np.ndarray:
     """Unit vectors (..., 3) in a REP-103 frame for yaw (CCW from x) and latitude (up)."""
     c = np.cos(lat)
     return np.stack([c * np.cos(yaw), c * np.sin(yaw), np.sin(lat)], axis=-1)
-
-
-def angles(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`directions`: (yaw, latitude) of vectors (..., 3)."""
-    yaw = np.arctan2(d[..., 1], d[..., 0])
-    lat = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
-    return yaw, lat
 
 
 def apply_warp(warp: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

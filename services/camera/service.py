@@ -36,13 +36,14 @@ import cv2
 import numpy as np
 
 from common.bus import Bus, Publisher
+from common.clock import Backoff, RateCap
 from common.log import RateLimitedLog
 from common.messages import ENCODINGS, Frame
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
 from services.camera.calibration import Calibration, CalibrationError
-from services.camera.sources import Backoff, Grabbed, Grabber, SourceEnded, SourceError, SourceOptions, make_source, parse_source
-from services.camera.stitch import BandGeometry, EquirectResampler, FisheyeStitcher, FrameSizeError, Passthrough
+from services.camera.sources import Grabbed, Grabber, SourceEnded, SourceError, SourceOptions, make_source, parse_source
+from services.camera.stitch import BandGeometry, EquirectResampler, FisheyeStitcher, FrameSizeError, Passthrough, band_maker
 
 log = logging.getLogger("camera")
 
@@ -143,13 +144,7 @@ class Pipeline:
     def _build(self, image: np.ndarray) -> None:
         h, w = image.shape[:2]
         t0 = time.perf_counter()
-        yaw = self.settings.yaw_offset_rad
-        if self.kind == "fisheye":
-            self.maker = FisheyeStitcher(self.calibration, (w, h), self.band, yaw)
-        elif self.kind == "equirect":
-            self.maker = EquirectResampler((w, h), self.band, self.calibration.yaw_offset_rad + yaw)
-        else:
-            self.maker = Passthrough(self.band)
+        self.maker = band_maker(self.kind, self.calibration, (w, h), self.band, self.settings.yaw_offset_rad)
         log.info(
             "band maker ready",
             extra={"fields": {"kind": self.kind, "input": f"{w}x{h}", "band": f"{self.band.width}x{self.band.height}",
@@ -272,16 +267,13 @@ async def _publish(
 ) -> None:
     """The newest frame, at most ``max_rate_hz`` times a second, until cancelled."""
     clock = bus.clock
-    min_period_ns = int(1e9 / settings.max_rate_hz)
+    cap = RateCap(settings.max_rate_hz, clock)
     fisheye_period_ns = int(1e9 / settings.fisheye_rate_hz) if fisheye_pub is not None else 0
-    last_ns: int | None = None
     last_fisheye_ns: int | None = None
     seq = fisheye_seq = 0
     while True:
         await inbox.wait()
-        now = clock.monotonic_ns()
-        if last_ns is not None and now - last_ns < min_period_ns:
-            await clock.sleep((min_period_ns - (now - last_ns)) / 1e9)
+        await cap.wait()
         grabbed = inbox.take()
         if grabbed is None:
             continue

@@ -33,15 +33,14 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 
-from common.clock import Clock, SystemClock
+from common.clock import Backoff, Clock, SystemClock
 from common.log import RateLimitedLog
 
 log = logging.getLogger("camera")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
-#: The Insta360 Air's USB id and its modes (both circles side by side, 30 fps).
+#: The Insta360 Air's USB id (modes 1472x736, 2176x1088, 3008x1504, both circles side by side, 30 fps).
 INSTA360_AIR_USB_ID = "2e1a:1000"
-INSTA360_AIR_MODES = ((1472, 736), (2176, 1088), (3008, 1504))
 
 
 class SourceError(RuntimeError):
@@ -342,22 +341,6 @@ class Grabbed:
     image: np.ndarray
     stamp_ns: int
     index: int
-
-
-class Backoff:
-    """Retry delays: ``initial_s``, doubling up to ``max_s``; ``reset`` after a success."""
-
-    def __init__(self, initial_s: float = 0.25, max_s: float = 5.0) -> None:
-        self.initial_s, self.max_s = min(initial_s, max_s), max_s
-        self._next = self.initial_s
-
-    def next(self) -> float:
-        delay = self._next
-        self._next = min(self._next * 2, self.max_s)
-        return delay
-
-    def reset(self) -> None:
-        self._next = self.initial_s
 
 
 class Grabber:

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.sectors import column_yaw
-from services.camera.calibration import Calibration, Lens, apply_warp, directions, wrap_angle
+from common.sectors import column_yaw, wrap_angle
+from services.camera.calibration import Calibration, Lens, apply_warp, directions
 
 #: Map coordinate for "no lens sees this": far outside any frame, so remap gives black.
 OUTSIDE = -100.0
@@ -332,6 +332,22 @@ class Passthrough:
     def __call__(self, frame: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         self.check(frame)
         return frame
+
+
+def band_maker(
+    kind: str, calibration: Calibration, frame_size: tuple[int, int], band: BandGeometry, yaw_offset_rad: float = 0.0
+) -> FisheyeStitcher | EquirectResampler | Passthrough:
+    """What turns frames of ``kind`` (fisheye, equirect or band) and ``frame_size`` into the band.
+
+    ``yaw_offset_rad`` adds to the calibration's, for fisheye and equirect input alike.
+    """
+    if kind == "fisheye":
+        return FisheyeStitcher(calibration, frame_size, band, yaw_offset_rad)
+    if kind == "equirect":
+        return EquirectResampler(frame_size, band, calibration.yaw_offset_rad + yaw_offset_rad)
+    if kind == "band":
+        return Passthrough(band)
+    raise ValueError(f"input kind {kind!r}: fisheye, equirect or band")
 
 
 def render_dual_fisheye(panorama: np.ndarray, calibration: Calibration, frame_size: tuple[int, int]) -> np.ndarray:

@@ -33,21 +33,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from common.sectors import sector_columns
+from common.sectors import crop_sectors
 
 FIT_MODES = ("squash", "pad")
-
-
-def sector_views(band: np.ndarray, n_split: int, overlap: float) -> list[np.ndarray]:
-    """Each sector of an HxWx3 band (design geometry, wrapping modulo W); views where possible."""
-    out = []
-    for cols in sector_columns(band.shape[1], n_split, overlap):
-        first, last = int(cols[0]), int(cols[-1])
-        if last - first + 1 == len(cols):  # one contiguous run of columns: a view
-            out.append(band[:, first : last + 1])
-        else:  # wraps around the right edge: [first, W) then [0, last]
-            out.append(np.concatenate([band[:, first:], band[:, : last + 1]], axis=1))
-    return out
 
 
 def fit_crop(
@@ -119,7 +107,7 @@ def fit_bands(
             raise ValueError(f"expected an HxWx3 uint8 RGB band, got {band.shape} {band.dtype}")
         if band.shape[1] < n_split:
             raise ValueError(f"a band {band.shape[1]} px wide cannot be split into {n_split} sectors")
-        for crop in sector_views(band, n_split, overlap):
+        for crop in crop_sectors(band, n_split, overlap, copy=False):
             fit_crop(crop, size_hw, mode, fill_rgb, out[k])
             k += 1
     return out

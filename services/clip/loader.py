@@ -248,8 +248,6 @@ def load_open_clip(
         try:
             model = open_clip.create_model(*create_args, **kwargs)
             tokenizer = open_clip.get_tokenizer(arch)
-        except ModelLoadError:
-            raise
         except Exception as exc:  # open_clip raises RuntimeError/OSError/ValueError/HF errors
             hint = OFFLINE_HINT.format(model=model_name, tag=source.value if source.kind == "tag" else "openai")
             raise ModelLoadError(

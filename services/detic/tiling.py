@@ -22,6 +22,8 @@ from typing import Sequence
 
 import numpy as np
 
+from common.sectors import take_columns
+
 
 @dataclass(frozen=True)
 class TileLayout:
@@ -71,13 +73,7 @@ def crop_tiles(band: np.ndarray, layout: TileLayout) -> list[np.ndarray]:
     """The windows of an H×W×C band, each side × side × C (wrapping ones joined across the seam)."""
     if band.shape[:2] != (layout.height, layout.width):
         raise ValueError(f"band is {band.shape[1]}x{band.shape[0]}, layout is for {layout.width}x{layout.height}")
-    tiles = []
-    for k, start in enumerate(layout.starts):
-        if start + layout.side <= layout.width:
-            tiles.append(band[:, start : start + layout.side])
-        else:
-            tiles.append(np.ascontiguousarray(band[:, layout.columns(k)]))
-    return tiles
+    return [take_columns(band, layout.columns(k)) for k in range(layout.count)]
 
 
 def tiles_to_band(tile_boxes: Sequence[np.ndarray], layout: TileLayout) -> tuple[np.ndarray, np.ndarray]:

@@ -189,6 +189,21 @@ class OwlVitDetector:
             out.append(BandDetections(names, boxes[keep], scores[keep]))
         return out
 
+    def preprocess(self, tiles: list[np.ndarray]) -> Any:
+        """Square RGB windows to the model's pixel tensor, on its device, by the model's own image processor."""
+        return self._processor.image_processor(
+            images=tiles, return_tensors="pt", input_data_format="channels_last", device=self._device
+        )["pixel_values"].to(self._device)
+
+    def forward(self, pixels: Any) -> Any:
+        """The image tower and both heads against the vocabulary's queries: the model's detection output."""
+        feature_map, _ = self._model.image_embedder(pixel_values=pixels)
+        b, h, w, d = feature_map.shape
+        feats = feature_map.reshape(b, h * w, d)
+        logits, _ = self._model.class_predictor(feats, self._queries.expand(b, -1, -1))
+        boxes = self._model.box_predictor(feats, feature_map)
+        return self._output_cls(logits=logits, pred_boxes=boxes)
+
     def _detect_tiles(self, tiles: list[np.ndarray], sides: list[int]) -> list[tuple[np.ndarray, ...]]:
         """(boxes in window pixels, scores, class indices) of each window, above its class threshold."""
         torch = self._torch
@@ -196,16 +211,7 @@ class OwlVitDetector:
         results: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         with torch.inference_mode():
             for i in range(0, len(tiles), self._tile_batch):
-                chunk = tiles[i : i + self._tile_batch]
-                pixels = image_processor(
-                    images=chunk, return_tensors="pt", input_data_format="channels_last", device=self._device
-                )["pixel_values"].to(self._device)
-                feature_map, _ = self._model.image_embedder(pixel_values=pixels)
-                b, h, w, d = feature_map.shape
-                feats = feature_map.reshape(b, h * w, d)
-                logits, _ = self._model.class_predictor(feats, self._queries.expand(b, -1, -1))
-                boxes = self._model.box_predictor(feats, feature_map)
-                outputs = self._output_cls(logits=logits, pred_boxes=boxes)
+                outputs = self.forward(self.preprocess(tiles[i : i + self._tile_batch]))
                 sizes = [(s, s) for s in sides[i : i + self._tile_batch]]
                 for r in image_processor.post_process_object_detection(
                     outputs, threshold=self._min_threshold, target_sizes=sizes
