@@ -28,7 +28,8 @@ import numpy as np
 from benchmarks.common import Row, median_time_s
 from services.camera.calibration import Calibration, Lens
 from services.camera.service import Pipeline, Settings, encode_band
-from services.camera.sources import Grabbed, ImageSource, SourceOptions
+from services.camera.configuration_sources import ImagesConfig
+from services.camera.sources import Grabbed, ImageSource, SourceContext
 from services.camera.stitch import BandGeometry, FisheyeStitcher, render_dual_fisheye
 from services.camera.synthetic import SyntheticBand
 
@@ -113,7 +114,7 @@ async def _service_path(frames: dict[tuple[int, int], np.ndarray], repeats: int)
             for size in SERVICE_INPUTS:
                 path = Path(tmp) / f"fisheye_{size[0]}.jpg"
                 cv2.imwrite(str(path), frames[size], [cv2.IMWRITE_JPEG_QUALITY, 90])
-                source = ImageSource(str(path), SourceOptions())
+                source = ImageSource(ImagesConfig(), str(path), SourceContext())
                 source.open()
                 for encoding in ("rgb8", "jpeg"):
                     settings = Settings(source=f"images:{path}", encoding=encoding)

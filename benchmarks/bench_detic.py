@@ -57,7 +57,7 @@ def _boxes(count: int, rng: np.random.Generator) -> tuple[list[str], np.ndarray]
 def run(quick: bool) -> list[Row]:
     import torch
 
-    from services.detic.backend import resolve_device
+    from common.runtime import resolve_device
     from services.detic.detectors.owlvit import OwlVitDetector
     from services.detic.offline import random_owlvit
     from services.detic.sbert import SentenceEncoder

@@ -40,6 +40,7 @@ from common.clock import Backoff, Clock, SystemClock
 from common.keys import Keys, key_matches
 from common.log import RateLimitedLog
 from common.messages import Message, MessageError
+from common.zconfig import zenoh_reason
 
 log = logging.getLogger("reflexnav.bus")
 
@@ -463,7 +464,8 @@ class ZenohBus(Bus):
             except zenoh.ZError as exc:
                 if not self._open_retry:
                     raise BusUnavailable(
-                        f"cannot reach zenoh at {self._describe} ({exc}); is `reflexnav up` (or a zenoh router) running?"
+                        f"cannot reach zenoh at {self._describe} ({zenoh_reason(exc)}); "
+                        "is `reflexnav up` (or a zenoh router) running?"
                     ) from None
                 delay = backoff.next()
                 log.warning("waiting for zenoh", extra={"fields": {"at": self._describe, "retry_s": delay}})

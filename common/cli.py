@@ -5,12 +5,16 @@
     reflexnav say "Go to the kitchen"  publish an instruction (--stop to stop)
     reflexnav status                   live services, and rate and age of every key
     reflexnav estop                    engage the latched e-stop (--release to lift it)
-    reflexnav calibrate ...            make and check the camera's calibration file
-                                       (the same as python -m services.camera calibrate)
+
+and the commands the services register (``reflexnav --help`` lists them),
+e.g. ``reflexnav calibrate`` from the camera service. A service adds one
+with an entry point in the ``reflexnav.commands`` group naming a
+:class:`Command`; ``common`` never imports a service.
 
 Every command but ``up`` is a zenoh client of ``tcp/127.0.0.1:7447`` unless
 told otherwise (the bus flags of ``--help``), and fails at once with a clear
-message when nothing is there.
+message when nothing is there. A mistake in a flag or an environment value
+is one line naming it, with exit status 2.
 """
 
 from __future__ import annotations
@@ -21,24 +25,43 @@ import collections
 import logging
 import sys
 import time
+from importlib import metadata
 from typing import Sequence
 
 import msgpack
 
 from common.bus import BusUnavailable, Traffic, ZenohBus
+from common.cliparse import EXIT_USAGE, Command, Parser, usage_error
 from common.instruction import next_instruction_id
 from common.keys import Keys
-from common.launcher import DEFAULT_LISTEN, SERVICES, LaunchPlan, parse_extra_args, up
-from common.log import setup_logging
-from common.messages import MAX_LABEL_CHARS, MODES, EStop, Instruction
-from common.zconfig import BusOptions, add_bus_arguments, bus_options_from_args, zenoh_config
+from common.launcher import DEFAULT_LISTEN, SERVICES, LaunchPlan, RouterUnavailable, parse_extra_args, router_options, up
+from common.log import add_log_arguments, log_options, setup_logging
+from common.messages import MAX_LABEL_CHARS, MAX_SEQ, MODES, EStop, Instruction
+from common.zconfig import BusConfigError, add_bus_arguments, bus_options_from_args, init_zenoh_log, zenoh_config
 
 log = logging.getLogger("reflexnav")
 
+#: Entry-point group of the subcommands services add.
+COMMANDS_GROUP = "reflexnav.commands"
 
-def _client_bus(args: argparse.Namespace) -> tuple[ZenohBus, BusOptions]:
-    opts = bus_options_from_args(args)
-    return ZenohBus(zenoh_config(opts), keys=Keys(opts.namespace), describe=", ".join(opts.connect)), opts
+
+def registered_commands() -> dict[str, Command]:
+    """The subcommands services registered, by name (a broken entry is skipped with a warning)."""
+    found: dict[str, Command] = {}
+    for ep in metadata.entry_points(group=COMMANDS_GROUP):
+        try:
+            command = ep.load()
+        except Exception as exc:  # a broken optional command must not take the whole CLI down
+            log.warning("cannot load command %s (%s: %s)", ep.name, type(exc).__name__, exc)
+            continue
+        found[command.name] = command
+    return found
+
+
+def _client_bus(args: argparse.Namespace) -> tuple[ZenohBus, str]:
+    """The command's bus, from the options and config ``main`` validated."""
+    opts = args.bus_options
+    return ZenohBus(args.bus_config, keys=Keys(opts.namespace), describe=opts.describe()), opts.describe()
 
 
 # -- say ----------------------------------------------------------------------------------
@@ -46,14 +69,20 @@ async def say(args: argparse.Namespace) -> int:
     text = "" if args.stop else " ".join(args.text).strip()
     if not text and not args.stop:
         print("reflexnav say: give an instruction, or --stop", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     bus, _ = _client_bus(args)
     async with bus:
         key = bus.keys.cmd_instruction
         known = [r.msg for r in await bus.query(key, Instruction.decode, timeout_s=args.timeout_s)]
-        ins = Instruction(
-            id=next_instruction_id(known, time.time_ns()), text=text, stamp_ns=time.time_ns(), mode=args.mode or ""
-        )
+        ins_id = next_instruction_id(known, time.time_ns())
+        if ins_id > MAX_SEQ:
+            print(
+                f"reflexnav say: a holder reports instruction id {MAX_SEQ}, the largest there is; no newer instruction "
+                "can replace it until every holder restarts (or a holder of that id is not yours: check who publishes it)",
+                file=sys.stderr,
+            )
+            return 1
+        ins = Instruction(id=ins_id, text=text, stamp_ns=time.time_ns(), mode=args.fusion_mode or "")
         bus.put(key, ins)
         # Confirm: ask the holders (clip, detic, fusion, the launcher) what they now hold.
         holders = 0
@@ -82,10 +111,8 @@ def _estop_reason(raw: str) -> str:
 async def estop(args: argparse.Namespace) -> int:
     """Engage (or ``--release``) the latched e-stop and confirm who holds it.
 
-    The state with the newest ``stamp_ns`` wins at every holder (base,
-    fusion, the launcher). It is re-published until a holder reports
-    exactly this state, so a sample lost while the session settles cannot
-    leave the robot running.
+    It is re-published until a holder reports exactly this state, so a
+    sample lost while the session settles cannot leave the robot running.
     """
     engaged = not args.release
     bus, _ = _client_bus(args)
@@ -120,7 +147,7 @@ def _stamp_of(payload: bytes) -> int | None:
 
 
 async def status(args: argparse.Namespace) -> int:
-    bus, opts = _client_bus(args)
+    bus, where = _client_bus(args)
     stats: dict[str, list] = collections.defaultdict(lambda: [0, 0, None])  # count, bytes, last stamp
 
     def on_sample(key: str, payload: bytes) -> None:
@@ -138,7 +165,7 @@ async def status(args: argparse.Namespace) -> int:
         elapsed = time.monotonic() - t0
         undeclare()
     now = time.time_ns()
-    print(f"bus: {', '.join(opts.connect)}  namespace: {opts.namespace or '-'}")
+    print(f"bus: {where}  namespace: {bus.keys.namespace or '-'}")
     print(f"\nservices ({len(tokens)} live):")
     for token in tokens:
         *_, service, instance = token.split("/")
@@ -156,78 +183,105 @@ async def status(args: argparse.Namespace) -> int:
 
 # -- up -----------------------------------------------------------------------------------
 async def run_up(args: argparse.Namespace) -> int:
+    return await up(args.plan, args.router_options, args.router_config)
+
+
+def _prepare_up(args: argparse.Namespace) -> None:
+    """Validate ``up``/``router`` flags while parsing (one line, exit 2): services, --args, the bus."""
+    listen = args.listen[-1] if args.listen else DEFAULT_LISTEN
     services = tuple(s.strip() for s in args.services.split(",") if s.strip())
-    plan = LaunchPlan(
-        listen=args.listen,
-        services=services,
-        namespace=args.namespace or "",
-        extra_args=parse_extra_args(args.args),
+    args.plan = LaunchPlan(
+        listen=listen, services=services, namespace=args.namespace or "", extra_args=parse_extra_args(args.args)
     )
-    return await up(plan)
+    args.router_options = router_options(args.plan, bus_options_from_args(args, defaults=router_options(args.plan)))
+    args.router_config = zenoh_config(args.router_options)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="reflexnav", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--log-level", default="INFO")
-    sub = parser.add_subparsers(dest="command", required=True)
+def _positive_seconds(raw: str) -> float:
+    try:
+        value = float(raw)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{raw!r} is not a number of seconds") from None
+    if not 0 < value <= 3600:
+        raise argparse.ArgumentTypeError(f"{raw} is outside (0, 3600] seconds")
+    return value
 
-    p = sub.add_parser("up", help="start every service over an embedded zenoh router")
-    p.add_argument("--listen", default=DEFAULT_LISTEN, help=f"router endpoint (default {DEFAULT_LISTEN})")
-    p.add_argument("--services", default=",".join(SERVICES), help="comma-separated services to start")
-    p.add_argument("--namespace", default="", help="robot namespace for every key")
-    p.add_argument(
-        "--args",
-        action="append",
-        default=[],
-        metavar="SERVICE=ARGS",
-        help="extra arguments for one service, e.g. --args camera='--max-rate-hz 5' (repeatable)",
-    )
-    p.set_defaults(run=run_up)
 
-    p = sub.add_parser("router", help="only the router (and the latched instruction/e-stop), e.g. on the robot")
-    p.add_argument("--listen", default=DEFAULT_LISTEN, help=f"router endpoint (default {DEFAULT_LISTEN})")
-    p.add_argument("--namespace", default="", help="robot namespace for every key")
-    p.set_defaults(run=run_up, services="", args=[])
+def build_parser(commands: dict[str, Command] | None = None) -> argparse.ArgumentParser:
+    parser = Parser(prog="reflexnav", description=__doc__)
+    add_log_arguments(parser, formats=False)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    for name, what, services in (
+        ("up", "start every service over an embedded zenoh router", ",".join(SERVICES)),
+        ("router", "only the router (and the latched instruction/e-stop), e.g. on the robot", ""),
+    ):
+        p = sub.add_parser(name, help=what, description=what)
+        if name == "up":
+            p.add_argument("--services", default=services, help=f"comma-separated services to start (default: {services})")
+            p.add_argument(
+                "--args",
+                action="append",
+                default=[],
+                metavar="SERVICE=ARGS",
+                help="extra arguments for one service, e.g. --args camera='--max-rate-hz 5' (repeatable)",
+            )
+        else:
+            p.set_defaults(services="", args=[])
+        add_bus_arguments(p, mode=False, connect=False)
+        p.set_defaults(run=run_up, prepare=_prepare_up)
 
     p = sub.add_parser("say", help="publish an instruction on cmd/instruction")
     p.add_argument("text", nargs="*", help="the instruction, e.g. 'Go to the kitchen'")
     p.add_argument("--stop", action="store_true", help="publish the empty instruction: stop")
-    p.add_argument("--mode", choices=MODES, help="fusion mode for this instruction (default: fusion's own)")
-    p.add_argument("--timeout-s", type=float, default=1.0, help="how long to wait for holders to answer")
-    add_bus_arguments(p, mode_flag="--zenoh-mode")
+    p.add_argument("--fusion-mode", choices=MODES, help="fusion mode for this instruction (default: fusion's own)")
+    p.add_argument("--timeout-s", type=_positive_seconds, default=1.0, help="how long to wait for holders to answer")
+    add_bus_arguments(p)
     p.set_defaults(run=say)
 
     p = sub.add_parser("estop", help="engage the latched e-stop on cmd/estop (--release to lift it)")
     p.add_argument("--release", action="store_true", help="release the e-stop instead of engaging it")
     p.add_argument("--reason", default="", type=_estop_reason, help="why, shown in the holders' logs")
-    p.add_argument("--timeout-s", type=float, default=2.0, help="how long to wait for a holder to confirm")
+    p.add_argument("--timeout-s", type=_positive_seconds, default=2.0, help="how long to wait for a holder to confirm")
     add_bus_arguments(p)
     p.set_defaults(run=estop)
 
-    # Parsed by services.camera.calibrate (see main); listed here for --help.
-    sub.add_parser("calibrate", help="make and check the camera's calibration file (see 'reflexnav calibrate --help')")
-
     p = sub.add_parser("status", help="list live services and the rate and age of every key")
-    p.add_argument("--duration-s", type=float, default=2.0, help="how long to listen")
+    p.add_argument("--duration-s", type=_positive_seconds, default=2.0, help="how long to listen")
     add_bus_arguments(p)
     p.set_defaults(run=status)
+
+    for command in (commands or {}).values():
+        sub.add_parser(command.name, help=command.help, add_help=False)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["calibrate"]:
-        # Its own parser, shared with `python -m services.camera calibrate`; needs no bus.
-        from services.camera import calibrate
-
-        return calibrate.main(argv[1:], prog="reflexnav calibrate")
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
+    commands = registered_commands()
+    first = next((a for a in argv if not a.startswith("-")), None)
+    if first in commands:
+        # A service's command parses its own arguments (and its own --help).
+        i = argv.index(first)
+        return commands[first].main(argv[:i] + argv[i + 1 :], f"reflexnav {first}")
+    parser = build_parser(commands)
+    args = parser.parse_args(argv)
+    try:
+        level, _ = log_options(args)
+        if hasattr(args, "prepare"):
+            args.prepare(args)
+        else:  # refuse a bad bus flag before connecting
+            args.bus_options = bus_options_from_args(args)
+            args.bus_config = zenoh_config(args.bus_options)
+    except (BusConfigError, ValueError) as exc:
+        usage_error(f"reflexnav {args.command}", str(exc))
+    setup_logging(level)
+    init_zenoh_log()
     try:
         return asyncio.run(args.run(args))
-    except BusUnavailable as exc:
+    except (BusUnavailable, RouterUnavailable) as exc:
         print(f"reflexnav {args.command}: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except KeyboardInterrupt:
         return 130
 

@@ -24,17 +24,21 @@ import signal
 import sys
 from dataclasses import dataclass, field
 
+from typing import Any
+
 from common.bus import Bus, ZenohBus
+from common.estop import LatchedEStop
 from common.instruction import CurrentInstruction
 from common.keys import Keys
-from common.estop import LatchedEStop
 from common.service import instance_id
-from common.zconfig import BusOptions, zenoh_config
+from common.zconfig import DEFAULT_ENDPOINT, BusConfigError, BusOptions, check_endpoint, zenoh_config
 
 log = logging.getLogger("launcher")
 
 SERVICES = ("camera", "clip", "detic", "fusion", "base")
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = DEFAULT_ENDPOINT
+#: Bytes of a child's output relayed at a time; a longer line is relayed in pieces, never lost.
+PUMP_CHUNK = 64 * 1024
 
 
 @dataclass(frozen=True)
@@ -49,25 +53,42 @@ class LaunchPlan:
     stop_timeout_s: float = 4.0
 
     def __post_init__(self) -> None:
-        unknown = [s for s in self.services if s not in SERVICES] + [s for s in self.extra_args if s not in SERVICES]
+        unknown = [s for s in self.services if s not in SERVICES]
         if unknown:
-            raise ValueError(f"unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
+            raise BusConfigError(f"--services: unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
+        unknown = [s for s in self.extra_args if s not in SERVICES]
+        if unknown:
+            raise BusConfigError(f"--args: unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
+        check_endpoint(self.listen, "--listen")
+
+    @property
+    def child_endpoint(self) -> str:
+        """Where the children connect: the router's endpoint, with a wildcard host made loopback."""
+        proto, _, rest = self.listen.partition("/")
+        for anyhost in ("0.0.0.0:", "[::]:"):
+            if rest.startswith(anyhost):
+                rest = ("127.0.0.1:" if anyhost == "0.0.0.0:" else "[::1]:") + rest[len(anyhost):]
+        return f"{proto}/{rest}"
 
     def command(self, name: str) -> list[str]:
-        cmd = [sys.executable, "-m", f"services.{name}", "--mode", "client", "--connect", self.listen]
+        cmd = [sys.executable, "-m", f"services.{name}", "--zenoh-mode", "client", "--connect", self.child_endpoint]
         if self.namespace:
             cmd += ["--namespace", self.namespace]
         return cmd + list(self.extra_args.get(name, ()))
 
 
 def parse_extra_args(items: list[str]) -> dict[str, tuple[str, ...]]:
-    """``["clip=--max-rate-hz 5", ...]`` to ``{"clip": ("--max-rate-hz", "5")}``."""
+    """``["clip=--max-rate-hz 5", ...]`` to ``{"clip": ("--max-rate-hz", "5")}``; BusConfigError names a bad one."""
     out: dict[str, tuple[str, ...]] = {}
     for item in items:
         name, sep, rest = item.partition("=")
         if not sep:
-            raise ValueError(f"--args {item!r}: expected SERVICE=ARGS, e.g. clip='--max-rate-hz 5'")
-        out[name.strip()] = out.get(name.strip(), ()) + tuple(shlex.split(rest))
+            raise BusConfigError(f"--args {item!r}: expected SERVICE=ARGS, e.g. clip='--max-rate-hz 5'")
+        try:
+            words = tuple(shlex.split(rest))
+        except ValueError as exc:
+            raise BusConfigError(f"--args {item!r}: {exc}") from None
+        out[name.strip()] = out.get(name.strip(), ()) + words
     return out
 
 
@@ -79,10 +100,32 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
 
 
 async def _stream(name: str, stream: asyncio.StreamReader) -> None:
+    """Relay a child's output line by line with a ``name |`` prefix, whatever the line lengths.
+
+    Reads in chunks rather than ``readline()``, whose 64 KiB limit would end
+    the pump (and lose the child's later output) at the first long line; a
+    line longer than a chunk is relayed in pieces, the prefix only at its start.
+    """
     prefix = f"{name:<7}| ".encode()
     out = sys.stdout.buffer
-    while line := await stream.readline():
-        out.write(prefix + line if line.endswith(b"\n") else prefix + line + b"\n")
+    at_line_start = True
+    while chunk := await stream.read(PUMP_CHUNK):
+        pieces = chunk.split(b"\n")
+        for i, piece in enumerate(pieces):
+            last = i == len(pieces) - 1
+            if last and not piece:
+                break  # the chunk ended with a newline
+            if at_line_start:
+                out.write(prefix)
+            out.write(piece)
+            if last:
+                at_line_start = False
+            else:
+                out.write(b"\n")
+                at_line_start = True
+        out.flush()
+    if not at_line_start:
+        out.write(b"\n")
         out.flush()
 
 
@@ -150,20 +193,46 @@ class Launcher:
         return status
 
 
-async def up(plan: LaunchPlan) -> int:
-    """Run the router and the services until Ctrl-C or a service dies."""
+class RouterUnavailable(RuntimeError):
+    """The router cannot start (its port in use, an address not on this machine); the message says which."""
+
+
+def router_options(plan: LaunchPlan, base: BusOptions | None = None) -> BusOptions:
+    """The launcher's own session: a router on ``plan.listen``, the rest of ``base`` (config file, --cfg) kept."""
+    base = base or BusOptions(connect=())
+    return BusOptions(
+        mode="router",
+        connect=base.connect if base.connect != BusOptions().connect else (),
+        listen=(plan.listen,),
+        multicast_scouting=base.multicast_scouting,
+        config_file=base.config_file,
+        cfg=base.cfg,
+        namespace=plan.namespace,
+    )
+
+
+def _router_problem(listen: str, exc: BaseException) -> str:
+    text = str(exc)
+    if "Address already in use" in text:
+        return f"{listen} is in use: another `reflexnav up`, `reflexnav router` or zenoh router listens there (pick another port with --listen)"
+    if "Cannot assign requested address" in text or "Can not create a new TCP listener" in text:
+        return f"cannot listen on {listen}: that address is not on this machine"
+    return f"cannot start the router on {listen}: {text.split(' at /')[0]}"
+
+
+async def up(plan: LaunchPlan, options: BusOptions | None = None, config: Any = None) -> int:
+    """Run the router and the services until Ctrl-C or a service dies; RouterUnavailable if it cannot listen."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, stop.set)
     keys = Keys(plan.namespace)
-    options = BusOptions(mode="router", connect=(), listen=(plan.listen,), multicast_scouting=False)
-    bus = ZenohBus(zenoh_config(options), keys=keys, describe=plan.listen)
+    options = options or router_options(plan)
+    bus = ZenohBus(config if config is not None else zenoh_config(options), keys=keys, describe=plan.listen)
     try:
         await bus.__aenter__()
     except Exception as exc:
-        log.error("cannot start the router", extra={"fields": {"listen": plan.listen, "error": exc}})
-        return 2
+        raise RouterUnavailable(_router_problem(plan.listen, exc)) from None
     try:
         # Hold the latched state for late joiners, whoever else is alive.
         CurrentInstruction(bus)

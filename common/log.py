@@ -8,13 +8,18 @@ from flooding the log.
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
+import os
 import sys
 import threading
 import time
+from typing import Mapping
 
 _FMT_TIME = "%H:%M:%S"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+LOG_FORMATS = ("text", "json")
 
 
 class _TextFormatter(logging.Formatter):
@@ -41,6 +46,36 @@ class _JsonFormatter(logging.Formatter):
         if record.exc_info:
             obj["exc"] = self.formatException(record.exc_info)
         return json.dumps(obj, default=str)
+
+
+def add_log_arguments(parser: argparse.ArgumentParser, *, formats: bool = True) -> None:
+    """``--log-level`` (and ``--log-format``); resolve them with :func:`log_options`."""
+    g = parser.add_argument_group("logging")
+    g.add_argument(
+        "--log-level", type=str.upper, choices=LOG_LEVELS, metavar="{" + ",".join(LOG_LEVELS) + "}",
+        help="log level (default: INFO, or $REFLEXNAV_LOG_LEVEL)",
+    )
+    if formats:
+        g.add_argument(
+            "--log-format", choices=LOG_FORMATS, help="one line of text or one JSON object per event (default: text, or $REFLEXNAV_LOG_FORMAT)"
+        )
+
+
+def log_options(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> tuple[str, str]:
+    """(level, format) from the flags over ``REFLEXNAV_LOG_LEVEL``/``REFLEXNAV_LOG_FORMAT``; ValueError names the variable."""
+    env = os.environ if env is None else env
+    level = getattr(args, "log_level", None)
+    if level is None:
+        raw = env.get("REFLEXNAV_LOG_LEVEL", "INFO")
+        level = raw.strip().upper()
+        if level not in LOG_LEVELS:
+            raise ValueError(f"environment variable REFLEXNAV_LOG_LEVEL={raw!r}: expected one of {', '.join(LOG_LEVELS)}")
+    fmt = getattr(args, "log_format", None)
+    if fmt is None:
+        fmt = env.get("REFLEXNAV_LOG_FORMAT", "text").strip().lower()
+        if fmt not in LOG_FORMATS:
+            raise ValueError(f"environment variable REFLEXNAV_LOG_FORMAT={fmt!r}: expected one of {', '.join(LOG_FORMATS)}")
+    return level, fmt
 
 
 def setup_logging(level: str = "INFO", fmt: str = "text") -> None:

@@ -14,10 +14,14 @@ The model work is a :class:`SectorModel`; this loop owns everything else:
   result computed for an instruction that changed meanwhile is dropped;
 * robots on different instructions (namespace ``*``): one ``score`` call per
   instruction text per round, newest instruction first, so none starves;
-* validation: a frame that does not decode or is narrower than ``n_split``
-  columns is skipped alone; a result with NaN/inf similarities, the wrong
+* validation: a frame that does not decode, is narrower than ``n_split``
+  columns, or that the model declines (:meth:`SectorResult.skip`, e.g. a
+  band too small to detect in) is skipped alone, counted and logged as
+  skipped; a result with NaN/inf similarities, the wrong
   number of sectors, or a model call that raises, is logged (rate-limited)
   and not published, and the loop goes on;
+* normalisation (:func:`common.sectors.normalize`, with the result's
+  evidence mask when it has one: sectors without evidence sit at 0.1);
 * publishing ``Scores`` (s_i, a_i, sector yaws, frame seq/stamp,
   instruction id, compute time), plus ``Detections`` when the model has them.
 """
@@ -41,6 +45,14 @@ from common.messages import Detections, Frame, Instruction, MessageError, Scores
 from common.sectors import normalize, sector_yaws
 
 
+#: Exit status of a scorer whose model cannot be loaded (no weights offline, a missing file).
+EXIT_NO_MODEL = 2
+
+
+class ModelUnavailable(RuntimeError):
+    """A scorer's model (or the library it needs) cannot be loaded; the message says how to provide it."""
+
+
 @dataclass(frozen=True)
 class SectorResult:
     """What a model returns for one frame: s_i per sector, and optional extras."""
@@ -50,6 +62,15 @@ class SectorResult:
     sentences: tuple[str, ...] = ()
     #: Detic: (labels, boxes_xyxy, scores) on the whole band.
     detections: tuple[tuple[str, ...], tuple[tuple[float, float, float, float], ...], tuple[float, ...]] | None = None
+    #: Which sectors have evidence (Detic: detections); None = all. See common.sectors.normalize.
+    evidence: np.ndarray | None = None
+    #: Why the model did not score this frame ("" = it did); the loop counts and logs it as skipped.
+    skipped: str = ""
+
+    @classmethod
+    def skip(cls, reason: str) -> SectorResult:
+        """The model declines this frame (an unusable band): skipped, not an error."""
+        return cls(np.zeros(0), skipped=reason)
 
 
 class SectorModel(Protocol):
@@ -73,7 +94,7 @@ class ScorerStats:
     published: int = 0
     rejected: int = 0
     stale_results: int = 0
-    #: Frames skipped before scoring: undecodable, or narrower than n_split columns.
+    #: Frames skipped: undecodable, narrower than n_split columns, or declined by the model.
     skipped_frames: int = 0
     #: Frames whose model call (prepare or score) raised; the loop logs it and goes on.
     failed: int = 0
@@ -185,6 +206,10 @@ class _Scorer:
             warn.warning("count", "model returned a result count unlike the frame count", got=len(results), expected=len(work))
             return
         for (got, ns, ins), result in zip(work, results):
+            if result.skipped:
+                stats.skipped_frames += 1
+                warn.warning("declined", "frame skipped by the model", key=got.key, seq=got.msg.seq, reason=result.skipped)
+                continue
             current = self.instruction(ns)
             if current is None or current.id != ins.id:
                 stats.stale_results += 1  # the instruction changed while we computed
@@ -244,7 +269,9 @@ def _scores_message(
         warn.warning("shape", "model returned the wrong number of sectors, not published", got=s.shape, expected=len(yaws))
         return None
     try:
-        a = normalize(s)
+        a = normalize(s, result.evidence)
+        if result.evidence is not None:
+            s = np.where(result.evidence, s, 0.0)  # no evidence, no similarity: published as 0
         return Scores(
             model=model_name,
             frame_seq=frame.seq,

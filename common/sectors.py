@@ -16,6 +16,8 @@ import numpy as np
 
 #: Below this spread of similarities every sector is equally good (a_i = 1).
 FLAT_SPREAD = 1e-6
+#: a_i of the least similar sector, and of a sector with no evidence.
+FLOOR = 0.1
 
 
 def wrap_angle(theta: float | np.ndarray) -> float | np.ndarray:
@@ -91,18 +93,36 @@ def crop_sectors(band: np.ndarray, n_split: int, overlap: float = 0.25, *, copy:
     return [np.ascontiguousarray(c) for c in crops] if copy else crops
 
 
-def normalize(similarity: np.ndarray) -> np.ndarray:
+def normalize(similarity: np.ndarray, evidence: np.ndarray | None = None) -> np.ndarray:
     """a_i = 0.1 + 0.9 (s_i − s_min)/(s_max − s_min); all 1.0 when the spread is < 1e-6.
 
-    Raises ValueError on NaN or infinite input: a model that produced them
-    must not have its output published.
+    With ``evidence`` (a boolean mask: which sectors have anything to score,
+    Detic's sectors with detections), only those are normalised, among
+    themselves (one of them, or all equal, gives 1.0); the others sit at the
+    floor 0.1, and with no evidence anywhere every a_i is 1.0 (no preference).
+    The values of ``similarity`` outside the evidence are ignored.
+
+    Raises ValueError on NaN or infinite input where it is used: a model that
+    produced them must not have its output published.
     """
     s = np.asarray(similarity, dtype=np.float64)
     if s.ndim != 1 or s.size == 0:
         raise ValueError(f"expected a non-empty 1-D array of similarities, got shape {s.shape}")
-    if not np.isfinite(s).all():
-        raise ValueError(f"non-finite similarity at sectors {np.flatnonzero(~np.isfinite(s)).tolist()}")
-    lo, hi = s.min(), s.max()
-    if hi - lo < FLAT_SPREAD:
+    if evidence is None:
+        has = np.ones(s.shape, dtype=bool)
+    else:
+        has = np.asarray(evidence, dtype=bool)
+        if has.shape != s.shape:
+            raise ValueError(f"evidence mask {has.shape} does not match similarities {s.shape}")
+    if not has.any():
         return np.ones_like(s)
-    return 0.1 + 0.9 * ((s - lo) / (hi - lo))  # the ratio first: exactly 0.1 at s_min, 1.0 at s_max
+    used = s[has]
+    if not np.isfinite(used).all():
+        raise ValueError(f"non-finite similarity at sectors {np.flatnonzero(has & ~np.isfinite(s)).tolist()}")
+    a = np.full_like(s, FLOOR)
+    lo, hi = used.min(), used.max()
+    if hi - lo < FLAT_SPREAD:
+        a[has] = 1.0
+    else:
+        a[has] = FLOOR + (1.0 - FLOOR) * ((used - lo) / (hi - lo))  # the ratio first: exactly 0.1 at s_min, 1.0 at s_max
+    return a

@@ -29,10 +29,11 @@ import threading
 from typing import Any, Awaitable, Callable, Sequence
 
 from common.bus import Bus, ZenohBus
+from common.cliparse import Parser, usage_error
 from common.keys import Keys
-from common.log import setup_logging
+from common.log import add_log_arguments, log_options, setup_logging
 from common.settings import Settings, SettingsError
-from common.zconfig import BusOptions, add_bus_arguments, bus_options_from_args, zenoh_config
+from common.zconfig import BusConfigError, BusOptions, add_bus_arguments, bus_options_from_args, init_zenoh_log, zenoh_config
 
 log = logging.getLogger("reflexnav.service")
 
@@ -47,17 +48,27 @@ def instance_id() -> str:
 
 
 def build_parser(name: str, settings_cls: type[Settings], description: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=f"python -m services.{name}",
-        description=description,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = Parser(prog=f"python -m services.{name}", description=description)
     settings_cls.add_arguments(parser, f"{name} settings (env REFLEXNAV_{name.upper()}_<NAME>)")
     add_bus_arguments(parser)
-    g = parser.add_argument_group("logging")
-    g.add_argument("--log-level", default=os.environ.get("REFLEXNAV_LOG_LEVEL", "INFO"))
-    g.add_argument("--log-format", choices=("text", "json"), default=os.environ.get("REFLEXNAV_LOG_FORMAT", "text"))
+    add_log_arguments(parser)
     return parser
+
+
+def parse_service_args(
+    name: str, settings_cls: type[Settings], argv: Sequence[str] | None = None, description: str | None = None
+) -> tuple[Settings, BusOptions, Any, argparse.Namespace]:
+    """Flags and environment to (settings, bus options, zenoh config, args); a mistake exits 2 with one line."""
+    parser = build_parser(name, settings_cls, description)
+    args = parser.parse_args(argv)
+    try:
+        settings = settings_cls.from_args(args, env_prefix=f"REFLEXNAV_{name.upper()}_")
+        bus_options = bus_options_from_args(args)
+        config = zenoh_config(bus_options)
+        args.log_level, args.log_format = log_options(args)
+    except (SettingsError, BusConfigError, ValueError) as exc:
+        usage_error(parser.prog, str(exc))
+    return settings, bus_options, config, args
 
 
 def run_service(
@@ -68,15 +79,10 @@ def run_service(
     description: str | None = None,
 ) -> int:
     """Entry point of ``python -m services.<name>``; returns the exit status."""
-    parser = build_parser(name, settings_cls, description)
-    args = parser.parse_args(argv)
-    try:
-        settings = settings_cls.from_args(args, env_prefix=f"REFLEXNAV_{name.upper()}_")
-        bus_options = bus_options_from_args(args)
-    except (SettingsError, ValueError) as exc:
-        parser.error(str(exc))
+    settings, bus_options, config, args = parse_service_args(name, settings_cls, argv, description)
     setup_logging(args.log_level, args.log_format)
-    return _run(serve(name, settings, main, bus_options))
+    init_zenoh_log()
+    return _run(serve(name, settings, main, bus_options, config))
 
 
 def _run(coro: Awaitable[int]) -> int:
@@ -87,7 +93,7 @@ def _run(coro: Awaitable[int]) -> int:
     return uvloop.run(coro)  # type: ignore[arg-type]
 
 
-async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptions) -> int:
+async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptions, config: Any = None) -> int:
     """Run ``main`` on a zenoh bus until it returns or a signal arrives."""
     slog = logging.getLogger(name)
     loop = asyncio.get_running_loop()
@@ -110,8 +116,8 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
         loop.add_signal_handler(signum, on_signal, signum)
 
     keys = Keys(bus_options.namespace)
-    where = ", ".join(bus_options.connect + bus_options.listen) or "scouting"
-    bus = ZenohBus(zenoh_config(bus_options), keys=keys, open_retry=True, describe=where)
+    where = bus_options.describe()
+    bus = ZenohBus(config if config is not None else zenoh_config(bus_options), keys=keys, open_retry=True, describe=where)
     try:
         async with bus:
             bus.declare_token(keys.health(name, instance_id()))

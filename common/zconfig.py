@@ -1,12 +1,18 @@
 """One way, for every service and CLI command, to say how to reach the bus.
 
-Flags (``--mode``, ``--connect``, ``--listen``, ``--[no-]multicast-scouting``,
-``--zenoh-config FILE``, ``--cfg KEY:VALUE``, ``--namespace``) override the
-environment (``REFLEXNAV_MODE``, ``REFLEXNAV_CONNECT`` and
-``REFLEXNAV_LISTEN`` as comma-separated endpoints, ``REFLEXNAV_ZENOH_CONFIG``,
-``REFLEXNAV_NAMESPACE``), which overrides the defaults: a client of the
-router that ``reflexnav up`` holds on ``tcp/127.0.0.1:7447``, multicast
-scouting off, so nothing leaves the machine unless asked to.
+Flags (``--zenoh-mode``, ``--connect``, ``--listen``,
+``--[no-]multicast-scouting``, ``--zenoh-config FILE``, ``--cfg KEY:VALUE``,
+``--namespace``) override the environment (``REFLEXNAV_ZENOH_MODE``,
+``REFLEXNAV_CONNECT`` and ``REFLEXNAV_LISTEN`` as comma-separated endpoints,
+``REFLEXNAV_ZENOH_CONFIG``, ``REFLEXNAV_NAMESPACE``), which overrides the
+defaults: a client of the router that ``reflexnav up`` holds on
+``tcp/127.0.0.1:7447``, multicast scouting off, so nothing leaves the machine
+unless asked to.
+
+:func:`zenoh_config` builds the ``zenoh.Config`` and is called while the
+command line is parsed, so a missing or malformed config file, a ``--cfg``
+that zenoh refuses, or a malformed endpoint is a :class:`BusConfigError`
+naming the flag, before anything connects.
 """
 
 from __future__ import annotations
@@ -14,13 +20,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Mapping
 
 from common.keys import validate_namespace
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
+#: Zenoh's own log filter when RUST_LOG is unset: its errors only (a service waiting for its router
+#: would otherwise print zenoh's warning at every retry). RUST_LOG=warn shows why a TLS session was refused.
+ZENOH_LOG_DEFAULT = "error"
+
+
+class BusConfigError(ValueError):
+    """A bus flag, variable or config file zenoh cannot use; the message names it."""
 
 
 @dataclass(frozen=True)
@@ -38,32 +53,51 @@ class BusOptions:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"mode: {self.mode!r} is not one of {MODES}")
-        for ep in self.connect + self.listen:
-            if "/" not in ep:
-                raise ValueError(f"endpoint {ep!r}: expected PROTOCOL/ADDRESS, e.g. {DEFAULT_ENDPOINT}")
+            raise BusConfigError(f"--zenoh-mode: {self.mode!r} is not one of {', '.join(MODES)}")
+        for flag, endpoints in (("--connect", self.connect), ("--listen", self.listen)):
+            for ep in endpoints:
+                check_endpoint(ep, flag)
         for item in self.cfg:
             if ":" not in item:
-                raise ValueError(f"--cfg {item!r}: expected KEY:VALUE")
-        object.__setattr__(self, "namespace", validate_namespace(self.namespace))
+                raise BusConfigError(f"--cfg {item!r}: expected KEY:VALUE, e.g. 'transport/shared_memory/enabled:false'")
+        try:
+            object.__setattr__(self, "namespace", validate_namespace(self.namespace))
+        except ValueError as exc:
+            raise BusConfigError(f"--namespace: {exc}") from None
+
+    def describe(self) -> str:
+        """Where this process meets the bus, for logs and messages."""
+        return ", ".join(self.connect + self.listen) or "scouting"
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser, mode_flag: str = "--mode") -> None:
+_ENDPOINT = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")
+
+
+def check_endpoint(endpoint: str, flag: str) -> str:
+    """``endpoint`` if it has zenoh's PROTOCOL/ADDRESS shape, else a BusConfigError naming ``flag``."""
+    if not _ENDPOINT.match(endpoint):
+        raise BusConfigError(f"{flag} {endpoint!r}: expected PROTOCOL/ADDRESS, e.g. {DEFAULT_ENDPOINT}")
+    return endpoint
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, *, mode: bool = True, connect: bool = True) -> None:
     """Add the bus flags; every service and CLI command calls this.
 
-    ``reflexnav say`` passes ``mode_flag="--zenoh-mode"`` because its
-    ``--mode`` is the fusion mode of the instruction.
+    ``mode=False`` leaves out ``--zenoh-mode`` (the router of ``reflexnav
+    up`` is always a router).
     """
     g = parser.add_argument_group("zenoh bus")
-    g.add_argument(
-        mode_flag, dest="zenoh_mode", choices=MODES, help="zenoh session mode (default: client, or $REFLEXNAV_MODE)"
-    )
-    g.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT}, or $REFLEXNAV_CONNECT)",
-    )
+    if mode:
+        g.add_argument(
+            "--zenoh-mode", choices=MODES, help="zenoh session mode (default: client, or $REFLEXNAV_ZENOH_MODE)"
+        )
+    if connect:
+        g.add_argument(
+            "--connect",
+            action="append",
+            metavar="ENDPOINT",
+            help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT}, or $REFLEXNAV_CONNECT)",
+        )
     g.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable ($REFLEXNAV_LISTEN)"
     )
@@ -73,7 +107,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode_flag: str = "--mode"
         default=None,
         help="discover peers by UDP multicast (default: off)",
     )
-    g.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config file, applied before the flags")
+    g.add_argument(
+        "--zenoh-config", metavar="FILE", help="zenoh JSON5 config file, applied before the flags ($REFLEXNAV_ZENOH_CONFIG)"
+    )
     g.add_argument(
         "--cfg",
         action="append",
@@ -90,25 +126,42 @@ def _split(value: str | None) -> tuple[str, ...] | None:
     return tuple(v.strip() for v in value.split(",") if v.strip())
 
 
-def bus_options_from_args(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> BusOptions:
-    """Merge flags over environment over defaults."""
+def bus_options_from_args(
+    args: argparse.Namespace, env: Mapping[str, str] | None = None, *, defaults: BusOptions | None = None
+) -> BusOptions:
+    """Merge flags over environment over ``defaults``; raises BusConfigError."""
     env = os.environ if env is None else env
-    defaults = BusOptions()
-    connect = tuple(args.connect) if args.connect else _split(env.get("REFLEXNAV_CONNECT"))
+    defaults = defaults or BusOptions()
+    given_connect = getattr(args, "connect", None)
+    connect = tuple(given_connect) if given_connect else _split(env.get("REFLEXNAV_CONNECT"))
     listen = tuple(args.listen) if args.listen else _split(env.get("REFLEXNAV_LISTEN"))
+    mode = getattr(args, "zenoh_mode", None) or env.get("REFLEXNAV_ZENOH_MODE") or defaults.mode
+    config_file = args.zenoh_config or env.get("REFLEXNAV_ZENOH_CONFIG") or None
+    if config_file is not None and not Path(config_file).expanduser().is_file():
+        raise BusConfigError(f"--zenoh-config {config_file}: no such file")
     return BusOptions(
-        mode=args.zenoh_mode or env.get("REFLEXNAV_MODE") or defaults.mode,
+        mode=mode,
         connect=defaults.connect if connect is None else connect,
         listen=defaults.listen if listen is None else listen,
-        multicast_scouting=bool(args.multicast_scouting),
-        config_file=args.zenoh_config or env.get("REFLEXNAV_ZENOH_CONFIG") or None,
+        multicast_scouting=defaults.multicast_scouting if args.multicast_scouting is None else args.multicast_scouting,
+        config_file=config_file,
         cfg=tuple(args.cfg or ()),
         namespace=args.namespace if args.namespace is not None else env.get("REFLEXNAV_NAMESPACE", ""),
     )
 
 
+def zenoh_reason(exc: BaseException) -> str:
+    """zenoh's error text without its Rust source location and wrapper noise."""
+    text = str(exc)
+    text = re.sub(r"\s+at /\S+:\d+\.?$", "", text.strip())
+    match = re.search(r'msg: "(.*?)", location', text, re.S)
+    if match:
+        text = match.group(1)
+    return " ".join(text.replace("\\n", " ").split())
+
+
 def zenoh_config(opts: BusOptions) -> Any:
-    """Build the ``zenoh.Config`` for ``opts``.
+    """Build the ``zenoh.Config`` for ``opts``; raises BusConfigError naming the flag zenoh refused.
 
     A client fails to open while its router is unreachable; services retry
     that (see ``ZenohBus(open_retry=True)``), and once open a client
@@ -116,17 +169,37 @@ def zenoh_config(opts: BusOptions) -> Any:
     """
     import zenoh
 
-    conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(opts.mode))
+    try:
+        conf = zenoh.Config.from_file(str(Path(opts.config_file).expanduser())) if opts.config_file else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise BusConfigError(f"--zenoh-config {opts.config_file}: {zenoh_reason(exc)}") from None
+
+    def insert(flag: str, key: str, value: str) -> None:
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise BusConfigError(f"{flag}: {zenoh_reason(exc)}") from None
+
+    insert("--zenoh-mode", "mode", json.dumps(opts.mode))
     if opts.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        insert("--connect", "connect/endpoints", json.dumps(list(opts.connect)))
     if opts.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+        insert("--listen", "listen/endpoints", json.dumps(list(opts.listen)))
+    insert("--multicast-scouting", "scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
     for item in opts.cfg:
         key, value = item.split(":", 1)
-        conf.insert_json5(key.strip(), value.strip())
+        insert(f"--cfg {item!r}", key.strip(), value.strip())
     return conf
+
+
+def init_zenoh_log() -> None:
+    """zenoh's own log at ``$RUST_LOG``, else its errors only (zenoh's examples do the same)."""
+    import zenoh
+
+    try:
+        zenoh.init_log_from_env_or(ZENOH_LOG_DEFAULT)
+    except Exception:  # already initialised in this process (tests open many sessions)
+        pass
 
 
 def loopback_options(port: int, *, mode: str = "peer", listen: bool = False, connect_ports: tuple[int, ...] = ()) -> BusOptions:

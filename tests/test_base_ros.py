@@ -26,6 +26,7 @@ from common.messages import EStop, MessageError, Odom, Scan, Velocity
 from services.base import ros
 from services.base.ros import LASER_SCAN, ODOMETRY, TWIST, Ros1Codec, Ros2Codec, RosUnavailable
 from services.base.safety import Twist
+from services.base.configuration_links import Ros1Config, Ros2Config
 from services.base.service import Settings, main
 from tests.helpers import REPO, memory_pair, put_until, wait_for
 
@@ -40,6 +41,11 @@ TWIST_MD5 = "9f195f881246fdfa2798d1d3eebca84a"  # rosmsg md5 geometry_msgs/Twist
 def test_twist_md5_and_key_are_the_bridges():
     codec = Ros1Codec()
     assert codec.md5(TWIST) == TWIST_MD5
+    # zenoh-bridge-ros1's make_zenoh_key (topic_utilities.rs) has two formats:
+    # ros_mapping_format "${data_type:*}/${md5:*}/${topic:**}" ...
+    assert codec.topic_key(TWIST, "/cmd_vel", "") == f"{TWIST_HEX}/{TWIST_MD5}/cmd_vel"
+    assert codec.topic_key(TWIST, "/cmd_vel") == f"{TWIST_HEX}/{TWIST_MD5}/cmd_vel"
+    # ... and namespaced_ros_mapping_format "${data_type:*}/${md5:*}/${bridge_ns:*}/${topic:**}".
     assert codec.topic_key(TWIST, "/cmd_vel", "*") == f"{TWIST_HEX}/{TWIST_MD5}/*/cmd_vel"
     assert codec.topic_key(TWIST, "/cmd_vel", "fetch1") == f"{TWIST_HEX}/{TWIST_MD5}/fetch1/cmd_vel"
     # The other two, against the md5sums `rosmsg md5` prints on Noetic.
@@ -52,6 +58,27 @@ def test_ros2_keys_are_the_ros_names_without_leading_slash():
     assert Ros2Codec.topic_key("/cmd_vel") == "cmd_vel"
     assert Ros2Codec.topic_key("scan", "/fetch1") == "fetch1/scan"
     assert Ros2Codec.topic_key("/odom", "fetch1/") == "fetch1/odom"
+
+
+def test_ros2_key_with_a_bridge_namespace_follows_the_bridges_rule():
+    """zenoh-bridge-ros2dds's ros2_name_to_key_expr (ros2_utils.rs): with ``-n /fetch1`` the key is
+    ``config.namespace[1..] / ros2_name[1..]``, the bridge's namespace *added* in front of the ROS name."""
+
+    def ros2_name_to_key_expr(ros2_name: str, namespace: str) -> str:  # the bridge's rule, transcribed
+        return ros2_name[1:] if namespace == "/" else f"{namespace[1:]}/{ros2_name[1:]}"
+
+    config = Ros2Config(namespace="/fetch1")
+    for topic in ("/cmd_vel", "/base_scan", "/odom"):
+        assert Ros2Codec.topic_key(topic, config.namespace) == ros2_name_to_key_expr(topic, "/fetch1")
+    assert Ros2Codec.topic_key("/cmd_vel", Ros2Config().namespace) == ros2_name_to_key_expr("/cmd_vel", "/")
+
+
+def test_ros1_config_picks_the_key_form():
+    assert (Ros1Config().cmd_chunk, Ros1Config().sensor_chunks) == ("", ("", "*"))  # both forms read
+    star = Ros1Config(bridge_namespace="*")
+    assert (star.cmd_chunk, star.sensor_chunks) == ("reflexnav", ("", "*"))
+    named = Ros1Config(bridge_namespace="fetch1")
+    assert (named.cmd_chunk, named.sensor_chunks) == ("fetch1", ("fetch1",))
 
 
 def test_codec_refuses_a_non_finite_twist():
@@ -68,13 +95,13 @@ def test_yaw_from_quaternion():
 
 # -- the two serialisations, as the bridges carry them ----------------------------------------
 class Ros1Side:
-    """What zenoh-bridge-ros1 (default namespace '*') would put on and expect on zenoh."""
+    """What zenoh-bridge-ros1 in the form without a namespace chunk (1.0.0-rc.1) puts on and expects on zenoh."""
 
     name = "ros1"
-    args: dict = {}
-    cmd_key = f"{TWIST_HEX}/{TWIST_MD5}/reflexnav/cmd_vel"  # concrete: the base publishes, the bridge matches '*'
-    scan_key = Ros1Codec().topic_key(LASER_SCAN, "/base_scan", "*")
-    odom_key = Ros1Codec().topic_key(ODOMETRY, "/odom", "*")
+    config = Ros1Config()
+    cmd_key = f"{TWIST_HEX}/{TWIST_MD5}/cmd_vel"
+    scan_key = Ros1Codec().topic_key(LASER_SCAN, "/base_scan")
+    odom_key = Ros1Codec().topic_key(ODOMETRY, "/odom")
     ts = TS1
 
     def header(self, sec: int, nsec: int):
@@ -88,11 +115,21 @@ class Ros1Side:
         return self.ts.deserialize_ros1(payload, typename)
 
 
+class Ros1StarSide(Ros1Side):
+    """A newer zenoh-bridge-ros1 on its default bridge namespace '*': keys with the chunk '*'."""
+
+    name = "ros1"
+    config = Ros1Config(bridge_namespace="*")
+    cmd_key = f"{TWIST_HEX}/{TWIST_MD5}/reflexnav/cmd_vel"  # concrete: the base publishes, the bridge matches '*'
+    scan_key = Ros1Codec().topic_key(LASER_SCAN, "/base_scan", "*")
+    odom_key = Ros1Codec().topic_key(ODOMETRY, "/odom", "*")
+
+
 class Ros2Side(Ros1Side):
-    """What zenoh-bridge-ros2dds would put on and expect on zenoh (ROS namespace /fetch1)."""
+    """What zenoh-bridge-ros2dds would put on and expect on zenoh (bridge namespace /fetch1)."""
 
     name = "ros2"
-    args = {"ros2_namespace": "/fetch1"}
+    config = Ros2Config(namespace="/fetch1")
     cmd_key = "fetch1/cmd_vel"
     scan_key = "fetch1/base_scan"
     odom_key = "fetch1/odom"
@@ -109,7 +146,7 @@ class Ros2Side(Ros1Side):
         return self.ts.deserialize_cdr(payload, typename)
 
 
-@pytest.fixture(params=[Ros1Side, Ros2Side], ids=["ros1", "ros2"])
+@pytest.fixture(params=[Ros1Side, Ros1StarSide, Ros2Side], ids=["ros1", "ros1-star", "ros2"])
 def side(request):
     return request.param()
 
@@ -174,8 +211,10 @@ def test_decoders_say_why_they_drop(side):
 @contextlib.asynccontextmanager
 async def running_base(side, **changes):
     """The base service in-process on a memory bus; yields (test bus, ROS payloads received)."""
-    settings = Settings(base=side.name, publish_hz=50.0, max_linear_accel_mps2=100.0, max_angular_accel_radps2=100.0)
-    settings = settings.replace(**side.args, **changes)
+    settings = Settings(
+        base=side.name, base_config=side.config, publish_hz=50.0, max_linear_accel_mps2=100.0, max_angular_accel_radps2=100.0
+    )
+    settings = settings.replace(**changes)
     async with memory_pair() as (robot_side, base_bus):
         received: list[tuple[str, bytes]] = []
         robot_side.tap(side.cmd_key, lambda key, payload: received.append((key, payload)))
@@ -331,3 +370,15 @@ def test_help_and_dry_run_do_not_import_rosbags():
     probe = "import sys, services.base.service, services.base.links; print('rosbags' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=30)
     assert out.stdout.strip() == "False", out.stderr
+
+
+async def test_default_ros1_config_reads_the_sensors_in_both_key_forms():
+    side = Ros1Side()  # Ros1Config(): commands without the chunk, sensors in both forms
+    async with running_base(side) as (bus, _, base_bus):
+        scans = bus.subscribe_latest(bus.keys.sensors_scan, Scan.decode)
+        star = Ros1StarSide()
+        await wait_for(lambda: subscribed(base_bus, side.scan_key, star.scan_key), 2.0, "base subscribed to both forms")
+        bus.put(star.scan_key, laser_scan(side, [1.5]))
+        assert (await scans.next(timeout=2.0)).msg.ranges_m == (1.5,)
+        bus.put(side.scan_key, laser_scan(side, [2.5]))
+        assert (await scans.next(timeout=2.0)).msg.ranges_m == (2.5,)

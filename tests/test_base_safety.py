@@ -17,6 +17,7 @@ from common.clock import FakeClock
 from common.messages import Velocity
 from common.settings import SettingsError
 from services.base.safety import ZERO, CommandGate, Limits, Outcome, State, Twist
+from services.base.configuration_links import Ros1Config, Ros2Config
 from services.base.service import Settings
 
 PERIOD_S = 0.05  # 20 Hz
@@ -70,15 +71,28 @@ def test_defaults_are_the_issue_and_fetch_figures():
         ({"max_linear_mps": float("nan")}, "max_linear_mps"),
         ({"max_linear_accel_mps2": 0.0}, "max_linear_accel_mps2"),
         ({"cmd_timeout_ms": 60, "publish_hz": 10.0}, "cmd_timeout_ms"),  # shorter than one period
-        ({"cmd_vel_topic": "cmd vel"}, "cmd_vel_topic"),
-        ({"ros1_bridge_namespace": "a/b"}, "ros1_bridge_namespace"),
-        ({"ros1_cmd_namespace": "*"}, "ros1_cmd_namespace"),
         ({"base": "ros3"}, "base"),
+        ({"base": "ros2", "base_config": Ros1Config()}, "base_config"),
     ],
 )
 def test_bad_settings_name_the_field(changes, field):
     with pytest.raises(SettingsError, match=field):
         Settings(**changes)
+
+
+@pytest.mark.parametrize(
+    "config, changes, field",
+    [
+        (Ros1Config, {"cmd_vel_topic": "cmd vel"}, "cmd_vel_topic"),
+        (Ros1Config, {"bridge_namespace": "a/b"}, "bridge_namespace"),
+        (Ros1Config, {"cmd_namespace": "*"}, "cmd_namespace"),
+        (Ros2Config, {"namespace": "fetch 1"}, "namespace"),
+        (Ros2Config, {"scan_topic": "/9scan"}, "scan_topic"),
+    ],
+)
+def test_bad_link_settings_name_the_field(config, changes, field):
+    with pytest.raises(SettingsError, match=field):
+        config(**changes)
 
 
 def test_forwards_a_fresh_command_every_tick_and_ramps_at_the_accel_limit():

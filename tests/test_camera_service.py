@@ -16,6 +16,7 @@ from common.messages import Frame
 from common.settings import SettingsError
 from services.camera import service
 from services.camera.calibration import Calibration
+from services.camera.configuration_sources import ImagesConfig
 from services.camera.service import Settings
 from services.camera.stitch import render_dual_fisheye
 from services.camera.synthetic import SyntheticBand
@@ -64,7 +65,9 @@ async def test_image_folder_to_bands_and_a_wrong_sized_frame_is_skipped(tmp_path
     fisheye_frames(tmp_path)
     cv2.imwrite(str(tmp_path / "frame01b.jpg"), np.zeros((100, 100, 3), np.uint8))  # the odd one out
     caplog.set_level(logging.INFO, logger="camera")
-    settings = Settings(source=f"images:{tmp_path}", fps=200.0, max_rate_hz=200.0, encoding="jpeg", **SMALL)
+    settings = Settings(
+        source=f"images:{tmp_path}", source_config=ImagesConfig(rate_hz=200.0), max_rate_hz=200.0, encoding="jpeg", **SMALL
+    )
     async with running(settings) as (got, task):
         await wait_for(lambda: len(got) >= 8 or task.done(), 20.0, "8 bands")
         assert not task.done()
@@ -120,17 +123,24 @@ async def stops_with(settings: Settings) -> SystemExit:
     return exc.value
 
 
-@pytest.mark.parametrize("content", [None, b"\x00garbage" * 64])
-async def test_unreadable_or_missing_file_stops_with_a_clear_error(tmp_path, caplog, content):
+async def test_unreadable_file_stops_with_a_clear_error(tmp_path, caplog):
     path = tmp_path / "recording.mp4"
-    if content is not None:
-        path.write_bytes(content)
+    path.write_bytes(b"\x00garbage" * 64)
     caplog.set_level(logging.ERROR, logger="camera")
     assert (await stops_with(Settings(source=str(path), **SMALL))).code == 1
     (error,) = [r for r in caplog.records if r.levelno == logging.ERROR]
     reason = error.fields["reason"]
-    assert "recording.mp4" in reason
-    assert "no such file" in reason if content is None else ("not a video" in reason or "no decodable frame" in reason)
+    assert "recording.mp4" in reason and ("not a video" in reason or "no decodable frame" in reason)
+
+
+def test_missing_file_or_empty_folder_is_refused_with_the_settings(tmp_path):
+    # Before the bus: `python -m services.camera --source /nonexistent.mp4` exits 2 at once, never waits for zenoh.
+    with pytest.raises(SettingsError, match="source: video:.*recording.mp4: no such file"):
+        Settings(source=str(tmp_path / "recording.mp4"))
+    with pytest.raises(SettingsError, match="source: images:.*no image files"):
+        Settings(source=f"images:{tmp_path}")
+    with pytest.raises(SettingsError, match="calibration: no such file"):
+        Settings(calibration=str(tmp_path / "cal.json"))
 
 
 async def test_a_video_that_ends_stops_the_service_with_a_clear_error(tmp_path, caplog):
@@ -153,6 +163,7 @@ async def test_a_video_that_ends_stops_the_service_with_a_clear_error(tmp_path, 
 async def test_bad_calibration_file_stops_with_its_field_named(tmp_path, caplog):
     (tmp_path / "cal.json").write_text('{"lenses": [{"fov_rad": -1}, {}]}')
     caplog.set_level(logging.ERROR, logger="camera")
+    fisheye_frames(tmp_path)
     await stops_with(Settings(source=str(tmp_path), calibration=str(tmp_path / "cal.json"), **SMALL))
     assert "fov_rad" in caplog.records[-1].fields["reason"]
 
@@ -171,7 +182,7 @@ async def test_service_publishes_bands_at_the_requested_rate_over_zenoh(tmp_path
         args, size, encoding = ["--max-rate-hz", str(rate_hz)], (2000, 500), "rgb8"  # the defaults otherwise
     else:
         fisheye_frames(tmp_path)
-        args = ["--source", f"images:{tmp_path}", "--fps", "30", "--encoding", "jpeg", "--max-rate-hz", str(rate_hz), "--width", "800", "--height", "200"]
+        args = ["--source", f"images:{tmp_path}", "--images-rate-hz", "30", "--encoding", "jpeg", "--max-rate-hz", str(rate_hz), "--width", "800", "--height", "200"]
         size, encoding = (800, 200), "jpeg"
     port = free_port()
     arrivals: list[tuple[float, Frame]] = []

@@ -9,19 +9,21 @@ import numpy as np
 import pytest
 
 from common.clock import Backoff
+from services.camera.configuration_sources import ImagesConfig, UvcConfig, VideoConfig
 from services.camera.sources import (
     Grabber,
     ImageSource,
+    SourceContext,
     SourceEnded,
     SourceError,
-    SourceOptions,
     UvcSource,
     VideoSource,
     make_source,
     parse_source,
+    precheck_source,
 )
 
-OPTS = SourceOptions()
+CTX = SourceContext()
 
 
 def flat(value: int, size=(64, 32)) -> np.ndarray:
@@ -65,23 +67,23 @@ def test_image_folder_in_name_order_looping_and_skipping_bad_files(tmp_path, cap
         cv2.imwrite(str(tmp_path / name), flat(v))
     (tmp_path / "bb.png").write_bytes(b"\x89PNG garbage")
     (tmp_path / "notes.txt").write_text("not an image")
-    src = make_source(str(tmp_path), SourceOptions(fps=5.0))
+    src = make_source(str(tmp_path), ImagesConfig(rate_hz=5.0))
     assert isinstance(src, ImageSource) and src.period_s == pytest.approx(0.2)
     src.open()
     assert [int(src.read()[0, 0, 0]) for _ in range(7)] == [10, 20, 30, 10, 20, 30, 10]
     assert any("does not decode" in r.getMessage() and "bb.png" in str(r.fields) for r in caplog.records)
-    glob_src = ImageSource(str(tmp_path / "[ac].png"), OPTS)
+    glob_src = ImageSource(ImagesConfig(), str(tmp_path / "[ac].png"), CTX)
     glob_src.open()
     assert [int(glob_src.read()[0, 0, 0]) for _ in range(3)] == [10, 30, 10]
 
 
 def test_image_sources_that_cannot_work(tmp_path):
     with pytest.raises(SourceError, match="no such folder or file"):
-        ImageSource(str(tmp_path / "missing"), OPTS).open()
+        ImageSource(ImagesConfig(), str(tmp_path / "missing"), CTX).open()
     with pytest.raises(SourceError, match="no image files"):
-        ImageSource(str(tmp_path), OPTS).open()
+        ImageSource(ImagesConfig(), str(tmp_path), CTX).open()
     (tmp_path / "x.jpg").write_bytes(b"garbage")
-    src = ImageSource(str(tmp_path), OPTS)
+    src = ImageSource(ImagesConfig(), str(tmp_path), CTX)
     src.open()
     with pytest.raises(SourceError, match="none of its 1 image file"):
         src.read()
@@ -90,7 +92,7 @@ def test_image_sources_that_cannot_work(tmp_path):
 def test_video_file_plays_at_its_rate_then_ends_or_loops(tmp_path):
     path = tmp_path / "rec.avi"
     write_video(path, [40, 80, 120, 160, 200], fps=10.0)
-    src = make_source(str(path), OPTS)
+    src = make_source(str(path))
     assert isinstance(src, VideoSource)
     src.open()
     assert src.period_s == pytest.approx(0.1)
@@ -99,7 +101,7 @@ def test_video_file_plays_at_its_rate_then_ends_or_loops(tmp_path):
     with pytest.raises(SourceEnded, match="ended after 5 frames"):
         src.read()
     src.close()
-    looping = VideoSource(str(path), SourceOptions(loop=True, fps=25.0))
+    looping = VideoSource(VideoConfig(loop=True, rate_hz=25.0), str(path), CTX)
     looping.open()
     assert looping.period_s == pytest.approx(0.04)
     values = [int(looping.read()[:, :, 0].mean()) for _ in range(7)]
@@ -111,18 +113,28 @@ def test_unreadable_and_missing_video_files(tmp_path):
     garbage = tmp_path / "garbage.mp4"
     garbage.write_bytes(b"this is not a video" * 100)
     with pytest.raises(SourceError, match="garbage.mp4: (not a video|no decodable frame)"):
-        VideoSource(str(garbage), OPTS).open()
+        VideoSource(VideoConfig(), str(garbage), CTX).open()
     with pytest.raises(SourceError, match="no such file"):
-        VideoSource(str(tmp_path / "missing.mp4"), OPTS).open()
+        VideoSource(VideoConfig(), str(tmp_path / "missing.mp4"), CTX).open()
+
+
+def test_precheck_refuses_what_cannot_work_before_anything_opens(tmp_path):
+    with pytest.raises(SourceError, match="no such file"):
+        precheck_source(str(tmp_path / "missing.mp4"))
+    with pytest.raises(SourceError, match="no image files"):
+        precheck_source(f"images:{tmp_path}")
+    precheck_source("uvc:/dev/video-reflexnav-missing")  # a device may appear later: retried, not refused
+    cv2.imwrite(str(tmp_path / "a.png"), flat(10))
+    precheck_source(f"images:{tmp_path}")
 
 
 def test_missing_device_is_a_clear_error():
-    src = make_source("uvc:/dev/video-reflexnav-missing", OPTS)
+    src = make_source("uvc:/dev/video-reflexnav-missing")
     assert isinstance(src, UvcSource) and src.live
     with pytest.raises(SourceError, match="no such device /dev/video-reflexnav-missing.*2e1a:1000"):
         src.open()
     with pytest.raises(SourceError, match="/dev/video97"):
-        UvcSource("97", OPTS).open()
+        UvcSource(UvcConfig(), "97", CTX).open()
 
 
 class FlakyDevice:
@@ -175,7 +187,7 @@ def test_grabber_retries_a_live_device_and_delivers_after_it_comes_back():
 def test_grabber_reports_a_file_source_error_once_and_stops(tmp_path):
     failed = []
     done = threading.Event()
-    src = ImageSource(str(tmp_path / "nothing-here"), OPTS)
+    src = ImageSource(ImagesConfig(), str(tmp_path / "nothing-here"), CTX)
     grabber = Grabber(src, lambda g: None, lambda e: (failed.append(e), done.set()))
     with grabber:
         assert done.wait(5.0)

@@ -25,6 +25,7 @@ from common.sectors import column_yaw, crop_sectors, sector_columns, sector_yaws
 from common.settings import SettingsError
 from services.clip.crops import fit_bands, fit_crop
 from services.clip.loader import OFFLINE_HINT, ModelLoadError, resolve_weights
+from services.clip.configuration_open_clip import OpenClipConfig
 from services.clip.service import Settings
 from tests.helpers import scorer_loop
 
@@ -207,23 +208,21 @@ def test_weights_that_are_not_there_fail_naming_how_to_provide_them(tmp_path):
 
 def test_settings_defaults_are_the_papers():
     s = Settings()
-    assert (s.backend, s.clip_model, s.clip_pretrained) == ("open_clip", "ViT-B-32", "openai")
+    assert s.clip_backend == "open_clip" and s.clip_backend_config == OpenClipConfig()
+    assert (s.clip_backend_config.model, s.clip_backend_config.pretrained) == ("ViT-B-32", "openai")
     assert (s.n_split, s.overlap, s.max_rate_hz, s.fit, s.precision) == (8, 0.25, 12.0, "squash", "auto")
 
 
 @pytest.mark.parametrize(
     "changes, field",
     [
-        ({"clip_pretrained": "/no/such/weights.bin"}, "clip_pretrained"),
-        ({"clip_pretrained": " "}, "clip_pretrained"),
-        ({"clip_model": ""}, "clip_model"),
-        ({"clip_model_config": "/no/such/config.json", "clip_pretrained": "random"}, "clip_model_config"),
         ({"n_split": 0}, "n_split"),
         ({"overlap": 0.6, "n_split": 1}, "overlap"),
         ({"fit": "centre"}, "fit"),
         ({"device": "gpu"}, "device"),
         ({"device": "cpu", "precision": "fp16"}, "precision"),
         ({"max_rate_hz": 0.0}, "max_rate_hz"),
+        ({"clip_backend": "onnx"}, "clip_backend"),
     ],
 )
 def test_settings_reject_what_they_cannot_use_and_name_the_field(changes, field):
@@ -231,12 +230,37 @@ def test_settings_reject_what_they_cannot_use_and_name_the_field(changes, field)
         Settings(**changes)
 
 
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"pretrained": "/no/such/weights.bin"}, "--clip-pretrained: no such file"),
+        ({"pretrained": " "}, "pretrained"),
+        ({"model": ""}, "model"),
+        ({"model_config": "/no/such/config.json", "pretrained": "random"}, "model_config"),
+    ],
+)
+def test_open_clip_config_rejects_what_it_cannot_use(changes, message):
+    with pytest.raises(SettingsError, match=message):
+        OpenClipConfig(**changes)
+
+
 def test_settings_with_a_model_config_need_local_weights(tmp_path):
     cfg = tmp_path / "arch.json"
     cfg.write_text("{}")
     with pytest.raises(SettingsError, match="local checkpoint"):
-        Settings(clip_model="mine", clip_model_config=str(cfg), clip_pretrained="openai")
-    assert Settings(clip_model="mine", clip_model_config=str(cfg), clip_pretrained="random").clip_model == "mine"
+        OpenClipConfig(model="mine", model_config=str(cfg), pretrained="openai")
+    assert OpenClipConfig(model="mine", model_config=str(cfg), pretrained="random").model == "mine"
+
+
+def test_open_clip_flags_keep_their_clip_prefix():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    Settings.add_arguments(parser)
+    args = parser.parse_args(["--clip-model", "ViT-S-32", "--clip-pretrained", "random", "--threads", "2"])
+    s = Settings.from_args(args, env={"REFLEXNAV_CLIP_CLIP_CACHE_DIR": "/tmp/c"}, env_prefix="REFLEXNAV_CLIP_")
+    assert s.clip_backend_config == OpenClipConfig(model="ViT-S-32", pretrained="random", cache_dir="/tmp/c")
+    assert s.threads == 2
 
 
 # -- the scorer loop with a scripted stand-in -------------------------------------------------

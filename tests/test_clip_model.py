@@ -29,6 +29,7 @@ from common.service import build_parser  # noqa: E402
 from services.clip import service  # noqa: E402
 from services.clip.loader import ModelLoadError, load_open_clip  # noqa: E402
 from services.clip.model import ClipSectorModel  # noqa: E402
+from services.clip.configuration_open_clip import OpenClipConfig  # noqa: E402
 from services.clip.service import Settings, load_model  # noqa: E402
 from tests.helpers import scorer_loop  # noqa: E402
 
@@ -38,10 +39,8 @@ W, H, N = 2000, 500, 8
 
 
 def tiny_settings(tiny_clip, **changes) -> Settings:
-    base = dict(
-        clip_model=tiny_clip.name, clip_model_config=str(tiny_clip.config), clip_pretrained=str(tiny_clip.checkpoint), device="cpu"
-    )
-    return Settings(**{**base, **changes})
+    config = OpenClipConfig(model=tiny_clip.name, model_config=str(tiny_clip.config), pretrained=str(tiny_clip.checkpoint))
+    return Settings(**{"clip_backend_config": config, "device": "cpu", **changes})
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +82,7 @@ async def test_checkpoint_file_loads_back_through_the_command_line_flags(tiny_cl
 
 
 async def test_hub_style_folder_loads_with_its_own_config_and_weights(tiny_clip):
-    m = await load_model(Settings(clip_pretrained=str(tiny_clip.hub_folder), device="cpu", fit="pad"))
+    m = await load_model(Settings(clip_backend_config=OpenClipConfig(pretrained=str(tiny_clip.hub_folder)), device="cpu", fit="pad"))
     assert same_weights(m.model, saved_state(tiny_clip))
     assert m.name == "open_clip:local-dir/tiny-clip-hub" and m.input_hw == (32, 32) and m.fit == "pad"
     m.prepare("go to the kitchen")
@@ -236,7 +235,8 @@ def test_unknown_tag_unknown_architecture_and_a_corrupt_file_fail_clearly(tiny_c
 
 
 async def test_service_main_exits_with_status_2_when_the_model_cannot_load(tmp_path, caplog):
-    settings = Settings(clip_pretrained="openai", clip_cache_dir=str(tmp_path / "empty-cache"), device="cpu")
+    config = OpenClipConfig(pretrained="openai", cache_dir=str(tmp_path / "empty-cache"))
+    settings = Settings(clip_backend_config=config, device="cpu")
     async with MemoryBus() as bus:
         with caplog.at_level(logging.ERROR, logger="clip"), pytest.raises(SystemExit) as exited:
             await service.main(settings, bus)

@@ -55,7 +55,7 @@ def clip_service(port: int, tiny_clip: SavedClip, *extra: str) -> Proc:
         "--clip-model-config", str(tiny_clip.config),
         "--clip-pretrained", str(tiny_clip.checkpoint),
         "--device", "cpu",
-        "--cpu-threads", "1",
+        "--threads", "1",
         "--max-rate-hz", "50",
         *extra,
         env=OFFLINE,

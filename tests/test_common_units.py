@@ -13,7 +13,7 @@ from common.clock import Backoff, FakeClock, RateCap, ticks
 from common.keys import Keys, key_matches
 from common.log import RateLimitedLog
 from common.settings import Settings, SettingsError, setting
-from common.zconfig import DEFAULT_ENDPOINT, BusOptions, add_bus_arguments, bus_options_from_args, zenoh_config
+from common.zconfig import DEFAULT_ENDPOINT, BusConfigError, BusOptions, add_bus_arguments, bus_options_from_args, zenoh_config
 
 
 def test_keys_default_namespace_is_exactly_the_design():
@@ -63,6 +63,15 @@ def test_settings_flags_over_env_over_defaults():
     assert parse(["--rate-hz", "20", "--no-require-scan"], {"RX_RATE_HZ": "5"}) == Demo(rate_hz=20.0, require_scan=False)
 
 
+def test_settings_env_errors_name_the_variable_and_what_it_accepts():
+    with pytest.raises(SettingsError, match="environment variable RX_REQUIRE_SCAN='maybe': expected true or false"):
+        parse([], {"RX_REQUIRE_SCAN": "maybe"})
+    with pytest.raises(SettingsError, match="environment variable RX_RATE_HZ='fast': expected a number"):
+        parse([], {"RX_RATE_HZ": "fast"})
+    with pytest.raises(SettingsError, match="RX_MODE='fast': expected one of all, clip, detic"):
+        parse([], {"RX_MODE": "fast"})
+
+
 def test_settings_errors_name_the_field_and_range():
     with pytest.raises(SettingsError, match=r"rate_hz: 0.0 is below the minimum 0.1 \(accepted: 0.1 .. 100.0\)"):
         Demo(rate_hz=0.0)
@@ -83,11 +92,11 @@ def bus_args(argv):
 def test_bus_options_defaults_env_and_flags():
     assert bus_options_from_args(bus_args([]), env={}) == BusOptions()
     assert BusOptions().connect == (DEFAULT_ENDPOINT,) and BusOptions().multicast_scouting is False
-    env = {"REFLEXNAV_CONNECT": "tcp/10.0.0.2:7447, tcp/10.0.0.3:7447", "REFLEXNAV_NAMESPACE": "fetch1", "REFLEXNAV_MODE": "peer"}
+    env = {"REFLEXNAV_CONNECT": "tcp/10.0.0.2:7447, tcp/10.0.0.3:7447", "REFLEXNAV_NAMESPACE": "fetch1", "REFLEXNAV_ZENOH_MODE": "peer"}
     o = bus_options_from_args(bus_args([]), env=env)
     assert o.connect == ("tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447") and o.namespace == "fetch1" and o.mode == "peer"
     o = bus_options_from_args(
-        bus_args(["--mode", "router", "--listen", "tcp/127.0.0.1:1", "--listen", "tcp/127.0.0.1:2", "--connect", "tcp/127.0.0.1:3",
+        bus_args(["--zenoh-mode", "router", "--listen", "tcp/127.0.0.1:1", "--listen", "tcp/127.0.0.1:2", "--connect", "tcp/127.0.0.1:3",
                   "--multicast-scouting", "--cfg", "transport/shared_memory/enabled:false", "--namespace", "r2"]),
         env=env,
     )
@@ -107,10 +116,25 @@ def test_zenoh_config_carries_every_option(tmp_path):
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("queries_default_timeout") == "1234"
     assert conf.get_json("adminspace/enabled") == "true"
-    with pytest.raises(ValueError, match="mode"):
+    with pytest.raises(BusConfigError, match="--zenoh-mode"):
         BusOptions(mode="mesh")
-    with pytest.raises(ValueError, match="endpoint"):
+    with pytest.raises(BusConfigError, match="--connect 'localhost'"):
         BusOptions(connect=("localhost",))
+    with pytest.raises(BusConfigError, match="--namespace"):
+        BusOptions(namespace="a b")
+
+
+def test_zenoh_config_refusals_name_the_flag(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(BusConfigError, match=f"--zenoh-config {bad}"):
+        zenoh_config(BusOptions(config_file=str(bad)))
+    with pytest.raises(BusConfigError, match="--cfg 'mode:\"bogus\"': unknown variant `bogus`"):
+        zenoh_config(BusOptions(cfg=('mode:"bogus"',)))
+    with pytest.raises(BusConfigError, match="--cfg 'no/such/key:1'"):
+        zenoh_config(BusOptions(cfg=("no/such/key:1",)))
+    with pytest.raises(BusConfigError, match="--zenoh-config /nothere.json5: no such file"):
+        bus_options_from_args(bus_args(["--zenoh-config", "/nothere.json5"]), env={})
 
 
 async def test_ticks_keep_the_grid_and_skip_missed_periods():

@@ -26,10 +26,12 @@ from services.detic.detectors.detic import (
     resolve_checkout_path,
     zero_shot_classifier,
 )
+from services.detic.detectors.configuration_detic import DeticConfig
+from services.detic.detectors.configuration_owlvit import OwlVitConfig
 from services.detic.sentences import (
     clipped_widths,
     cosine_similarities,
-    fill_empty_sectors,
+    plain_label,
     sector_sentences,
     sector_spans,
 )
@@ -123,21 +125,16 @@ def test_sentence_building_rejects_mismatched_inputs():
         sector_sentences(["a", "b"], np.array([box(0, 1)]), W, H, N, 0.25)
 
 
-def test_empty_sectors_take_the_lowest_non_empty_similarity_and_normalise_to_point_one():
-    s = np.array([0.5, 0.0, 0.2, 0.0, 0.9, 0.0, 0.0, 0.3])
-    empty = np.array([False, True, False, True, False, True, True, False])
-    filled = fill_empty_sectors(s, empty)
-    assert filled.tolist() == [0.5, 0.2, 0.2, 0.2, 0.9, 0.2, 0.2, 0.3]
-    a = normalize(filled)
-    assert a[empty] == pytest.approx(0.1) and a[4] == pytest.approx(1.0)
-
-
-def test_all_empty_sectors_mean_no_preference_and_none_empty_is_unchanged():
-    assert fill_empty_sectors(np.full(8, -3.0), np.ones(8, dtype=bool)).tolist() == [1.0] * 8
-    s = np.linspace(-0.5, 0.5, 8)
-    assert fill_empty_sectors(s, np.zeros(8, dtype=bool)).tolist() == s.tolist()
-    with pytest.raises(ValueError):
-        fill_empty_sectors(s, np.zeros(7, dtype=bool))
+def test_plain_label_names_as_the_paper_writes_them():
+    assert plain_label("monitor (computer equipment) computer monitor") == "monitor"
+    assert plain_label("monitor_(computer_equipment) computer_monitor") == "monitor"
+    assert plain_label("microwave_oven") == "microwave oven"
+    assert plain_label("bow (weapon)") == "bow"
+    assert plain_label("table") == "table"
+    monitor = next(n for n in lvis_v1().names if n.startswith("monitor ("))
+    labels = ["table", monitor, monitor, "apple"]
+    boxes = np.array([box(260, 480), box(300, 400), box(300, 380), box(300, 320)])  # areas: largest first
+    assert sector_sentences(labels, boxes, W, H, N, 0.0)[1] == "table, monitor, monitor, apple"
 
 
 def test_cosine_similarities_are_cosines_and_zero_vectors_give_zero():
@@ -273,9 +270,11 @@ def test_missing_vocabulary_file_is_a_clear_error(tmp_path):
 def test_settings_defaults_are_the_papers():
     s = Settings()
     assert (s.n_split, s.overlap, s.max_rate_hz) == (8, 0.25, 5.0)
-    assert s.detector == "owlvit" and s.detector_model == "google/owlvit-base-patch32"
+    assert s.detector == "owlvit" and s.detector_config == OwlVitConfig()
+    assert s.detector_config.model == "google/owlvit-base-patch32" and s.detector_config.score_threshold == 0.1
+    assert DeticConfig().score_threshold == 0.5  # Detic's demo threshold, the detic backend's default
     assert s.sbert_model == "all-MiniLM-L6-v2" and s.vocabulary == ""
-    assert set(DETECTORS) == {"owlvit", "detic"}
+    assert set(DETECTORS.names()) == {"owlvit", "detic"}
 
 
 @pytest.mark.parametrize(
@@ -283,15 +282,11 @@ def test_settings_defaults_are_the_papers():
     [
         ({"detector": "yolo"}, "detector"),
         ({"device": "gpu"}, "device"),
-        ({"text_prompt": "a photo"}, "text_prompt"),
         ({"n_split": 1, "overlap": 0.75}, "overlap"),
-        ({"score_threshold": 1.5}, "score_threshold"),
-        ({"tile_overlap": 0.95}, "tile_overlap"),
-        ({"max_detections": 0}, "max_detections"),
         ({"vocabulary": "/no/such/names.txt"}, "vocabulary"),
-        ({"detector_model": "/no/such/owlvit"}, "detector_model"),
         ({"sbert_model": "./no-such-sbert"}, "sbert_model"),
-        ({"detic_weights": "/no/such/detic.pth"}, "detic_weights"),
+        ({"precision": "fp16", "device": "cpu"}, "precision"),
+        ({"detector": "detic", "detector_config": OwlVitConfig()}, "detector_config"),
     ],
 )
 def test_settings_reject_what_they_cannot_use_and_name_the_field(changes, field):
@@ -299,14 +294,43 @@ def test_settings_reject_what_they_cannot_use_and_name_the_field(changes, field)
         Settings(**changes)
 
 
-def test_settings_from_environment():
+@pytest.mark.parametrize(
+    "config, changes, field",
+    [
+        (OwlVitConfig, {"prompt": "a photo"}, "prompt"),
+        (OwlVitConfig, {"score_threshold": 1.5}, "score_threshold"),
+        (OwlVitConfig, {"tile_overlap": 0.95}, "tile_overlap"),
+        (OwlVitConfig, {"max_detections": 0}, "max_detections"),
+        (OwlVitConfig, {"model": "/no/such/owlvit"}, "model"),
+        (DeticConfig, {"weights": "/no/such/detic.pth"}, "weights"),
+        (DeticConfig, {"config": "/no/such/detic.yaml"}, "config"),
+    ],
+)
+def test_backend_configs_reject_what_they_cannot_use(config, changes, field):
+    with pytest.raises(SettingsError, match=field):
+        config(**changes)
+
+
+def parse(argv, env):
     import argparse
 
     parser = argparse.ArgumentParser()
     Settings.add_arguments(parser)
-    args = parser.parse_args(["--tile-count", "8"])
-    s = Settings.from_args(args, env={"REFLEXNAV_DETIC_SCORE_THRESHOLD": "0.3"}, env_prefix="REFLEXNAV_DETIC_")
-    assert s.score_threshold == 0.3 and s.tile_count == 8
+    return Settings.from_args(parser.parse_args(argv), env=env, env_prefix="REFLEXNAV_DETIC_")
+
+
+def test_settings_from_flags_and_environment_per_backend():
+    s = parse(["--owlvit-tile-count", "8"], {"REFLEXNAV_DETIC_OWLVIT_SCORE_THRESHOLD": "0.3"})
+    assert s.detector_config == OwlVitConfig(score_threshold=0.3, tile_count=8)
+    s = parse(["--detector", "detic", "--detic-score-threshold", "0.4"], {})
+    assert s.detector_config == DeticConfig(score_threshold=0.4)
+
+
+def test_a_flag_of_another_backend_is_an_error_that_names_both():
+    with pytest.raises(SettingsError, match="--detic-weights: applies to --detector detic, not to owlvit"):
+        parse(["--detic-weights", "x.pth"], {})
+    with pytest.raises(SettingsError, match="--owlvit-model: no such folder"):
+        parse(["--owlvit-model", "/no/such/model"], {})
 
 
 # -- detector glue ------------------------------------------------------------------------
@@ -404,13 +428,32 @@ class _FixedEncoder:
         return np.ones((len(texts), 4), dtype=np.float32) / 2.0
 
 
-def test_scorer_declines_bad_bands_and_survives_a_failing_detector():
+def test_scorer_declines_bad_bands_as_skips_and_lets_a_failing_detector_raise():
     detector = _RaisingDetector()
     scorer = DeticScorer(detector, _FixedEncoder(), n_split=8, overlap=0.25)
     with pytest.raises(RuntimeError, match="prepare"):
         scorer.score([np.zeros((500, 2000, 3), np.uint8)])
     scorer.prepare("go to the kitchen")
     small = scorer.score([np.zeros((4, 8, 3), np.uint8)])
-    assert detector.calls == 0 and np.isnan(small[0].similarity).all()
-    failed = scorer.score([np.zeros((500, 2000, 3), np.uint8)])
-    assert detector.calls == 1 and np.isnan(failed[0].similarity).all()  # NaN: the loop publishes nothing
+    assert detector.calls == 0 and "smaller" in small[0].skipped  # a skip, not a NaN sentinel
+    with pytest.raises(RuntimeError, match="CUDA out of memory"):  # the scorer loop logs it and goes on
+        scorer.score([np.zeros((500, 2000, 3), np.uint8)])
+    assert detector.calls == 1
+
+
+class _OneBoxDetector:
+    """Not a model: one fixed box, to check the evidence mask the scorer hands the loop."""
+
+    name = "one-box"
+    vocabulary = parse_vocabulary("microwave oven\n", "v")
+
+    def detect(self, bands):
+        return [BandDetections(("microwave oven",), np.array([box(800, 900)]), np.array([0.9])) for _ in bands]
+
+
+def test_scorer_marks_only_sectors_with_detections_as_evidence():
+    scorer = DeticScorer(_OneBoxDetector(), _FixedEncoder(), n_split=8, overlap=0.0)
+    scorer.prepare("check the microwave oven")
+    (result,) = scorer.score([np.zeros((500, 2000, 3), np.uint8)])
+    assert result.evidence.tolist() == [False, False, False, True, False, False, False, False]
+    assert normalize(result.similarity, result.evidence).tolist() == [0.1, 0.1, 0.1, 1.0, 0.1, 0.1, 0.1, 0.1]

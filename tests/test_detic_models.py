@@ -22,6 +22,7 @@ from services.detic.backend import BandDetections, ModelUnavailable  # noqa: E40
 from services.detic.detectors.owlvit import OwlVitDetector  # noqa: E402
 from services.detic.offline import clip_tokenizer  # noqa: E402
 from services.detic.service import Settings, build_scorer, sector_results  # noqa: E402
+from services.detic.detectors.configuration_owlvit import OwlVitConfig  # noqa: E402
 from services.detic.tiling import tile_layout  # noqa: E402
 from services.detic.vocabulary import parse_vocabulary  # noqa: E402
 
@@ -34,7 +35,7 @@ KITCHEN = parse_vocabulary("microwave oven\nkettle\nbookcase\nsofa\ntoilet\n", "
 @pytest.fixture(scope="module")
 def scorer(tiny_owlvit):
     """The service's own build: LVIS v1, tiny OWL-ViT from its folder, the real MiniLM."""
-    return build_scorer(Settings(detector_model=str(tiny_owlvit), device="cpu", torch_threads=1))
+    return build_scorer(Settings(detector_config=OwlVitConfig(model=str(tiny_owlvit)), device="cpu", threads=1))
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +88,9 @@ def test_minilm_sentences_rank_the_microwave_sector_first(scorer):
     s = result.similarity
     assert int(np.argmax(s)) == 3
     empty = [1, 2, 4, 7]
-    assert s[empty] == pytest.approx(np.full(4, min(s[[0, 3, 5, 6]])))
-    assert normalize(s)[empty] == pytest.approx(np.full(4, 0.1))
+    assert result.evidence.tolist() == [True, False, False, True, False, True, True, False]
+    a = normalize(s, result.evidence)
+    assert a[empty] == pytest.approx(np.full(4, 0.1)) and a[3] == 1.0
     assert result.detections[0] == dets.labels
 
 
@@ -237,12 +239,12 @@ def test_scorer_scores_a_band_and_declines_a_tiny_one(scorer, band):
 def test_missing_models_fail_at_start_with_how_to_provide_them(tmp_path, tiny_owlvit):
     empty = tmp_path / "empty"
     empty.mkdir()  # a folder that is there but holds no model (a missing one is refused by Settings)
-    with pytest.raises(ModelUnavailable, match="--detector-model DIR"):
-        build_scorer(Settings(detector_model=str(empty), device="cpu"))
+    with pytest.raises(ModelUnavailable, match="--owlvit-model DIR"):
+        build_scorer(Settings(detector_config=OwlVitConfig(model=str(empty)), device="cpu"))
     from huggingface_hub import try_to_load_from_cache
 
     if not isinstance(try_to_load_from_cache("google/owlvit-base-patch32", "config.json"), str):
         with pytest.raises(ModelUnavailable, match="google/owlvit-base-patch32"):  # HF_HUB_OFFLINE=1, not cached
             build_scorer(Settings(device="cpu"))
     with pytest.raises(ModelUnavailable, match="--sbert-model DIR"):
-        build_scorer(Settings(detector_model=str(tiny_owlvit), sbert_model=str(empty), device="cpu"))
+        build_scorer(Settings(detector_config=OwlVitConfig(model=str(tiny_owlvit)), sbert_model=str(empty), device="cpu"))

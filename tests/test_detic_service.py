@@ -56,9 +56,9 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
         proc = Proc.service(
             "detic",
             port,
-            "--detector-model", str(tiny_owlvit),
+            "--owlvit-model", str(tiny_owlvit),
             "--device", "cpu",
-            "--torch-threads", "1",
+            "--threads", "1",
             "--max-rate-hz", "50",
             env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
         )  # fmt: skip
@@ -131,7 +131,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             bus.put(keys.frames_equirect, msgpack.packb({"v": 1, "seq": 9, "stamp_ns": 1, "width": W, "height": H,
                                                         "encoding": "rgb8", "data": b"short"}))  # fmt: skip
             bus.put(keys.frames_equirect, next_frame(width=8, height=4))
-            await wait_for(lambda: out.has("frame not scored"), 30.0, "the too-small frame declined")
+            await wait_for(lambda: out.has("frame skipped by the model"), 30.0, "the too-small frame declined as a skip")
             other = next_frame(width=320, height=80)  # another size, still a band: scored
             bus.put(keys.frames_equirect, other)
 
@@ -150,10 +150,10 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
 async def test_a_model_it_cannot_load_ends_the_service_at_start_with_how_to_provide_it(tmp_path):
     # A local folder that is not there is refused with the settings, before any bus is reached.
     missing = subprocess.run(
-        [sys.executable, "-m", "services.detic", "--detector-model", str(tmp_path / "no-such-model"), "--connect", endpoint(free_port())],
+        [sys.executable, "-m", "services.detic", "--owlvit-model", str(tmp_path / "no-such-model"), "--connect", endpoint(free_port())],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
-    assert missing.returncode == 2 and "detector_model: no such folder" in missing.stderr
+    assert missing.returncode == 2 and "--owlvit-model: no such folder" in missing.stderr
     # A folder without a model: the load fails, and the service says how to provide one.
     empty = tmp_path / "empty-model"
     empty.mkdir()
@@ -162,7 +162,7 @@ async def test_a_model_it_cannot_load_ends_the_service_at_start_with_how_to_prov
         proc = Proc.service(
             "detic",
             port,
-            "--detector-model", str(empty),
+            "--owlvit-model", str(empty),
             "--device", "cpu",
             env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
         )  # fmt: skip
@@ -172,4 +172,4 @@ async def test_a_model_it_cannot_load_ends_the_service_at_start_with_how_to_prov
             proc.stop()
     text = proc.output()
     assert proc.popen.returncode == 2, text[-3000:]  # EXIT_NO_MODEL
-    assert "cannot start" in text and "--detector-model DIR" in text and "HF_HOME" in text
+    assert "cannot start" in text and "--owlvit-model DIR" in text and "HF_HOME" in text

@@ -137,7 +137,7 @@ def test_require_scan(clock):
 
 
 def test_omni_base_translates_along_heading(clock):
-    ctl = ReflexController(ControlParams(base="omni", require_scan=False))
+    ctl = ReflexController(ControlParams(drive="omni", require_scan=False))
     v = step(ctl, clock, clip=scores(clock, LEFT), detic=scores(clock, LEFT, "detic"), scan=None).velocity
     assert math.hypot(v.linear_x_mps, v.linear_y_mps) == pytest.approx(0.3)
     assert math.atan2(v.linear_y_mps, v.linear_x_mps) == pytest.approx(v.heading_rad)

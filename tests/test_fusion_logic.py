@@ -39,12 +39,31 @@ def test_two_best_sectors_either_side_of_forward():
     assert (v, w) == pytest.approx((0.3, 0.068602), abs=1e-6)
 
 
-def test_ties_go_to_the_lower_index():
-    h = top_heading(np.ones(8), Y8, 2)
-    assert h.sectors == (0, 1)
-    assert h.theta_rad == pytest.approx(2.493398, abs=1e-6)  # between 157.5° (w=2) and 112.5° (w=1)
-    assert diff_drive(h.theta_rad, 0.3, 0.6, 0.5) == pytest.approx((0.0, 1.246699), abs=1e-6)  # turn in place
+def test_ties_above_the_minimum_go_to_the_lower_index():
+    e = np.array([0.1, 0.5, 0.9, 0.9, 0.1, 0.9, 0.1, 0.1])
+    assert top_heading(e, Y8, 2).sectors == (2, 3)
     assert top_heading(np.array([0.5, 0.9, 0.9, 0.2]), sector_yaws(4), 1).sectors == (1,)
+    assert top_heading(np.array([0.5, 0.9, 0.9, 0.2]), sector_yaws(4), 3).sectors == (1, 2, 0)
+
+
+def test_sectors_at_the_minimum_are_not_extracted():
+    # The revised rule's own example (Detic only, one object in sector 3): the old lower-index tie took
+    # sector 0 (behind-left) second and turned the heading to 51°; now the heading is sector 3's, 22.5°.
+    e = np.array([0.1, 0.1, 0.1, 1.0, 0.1, 0.1, 0.1, 0.1])
+    h = top_heading(e, Y8, 2)
+    assert h.sectors == (3,)
+    assert h.theta_rad == pytest.approx(math.pi / 8)  # ψ_3 = π − 2π·3.5/8 = 22.5°
+    v, w = diff_drive(h.theta_rad, 0.3, 0.6, 0.5)
+    assert v == 0.3 and w == pytest.approx(0.5 * math.pi / 8)  # drives at it
+    # Within 1e-9 of the minimum counts as the minimum.
+    assert top_heading(e + np.array([0, 1e-12, 0, 0, 0, 0, 0, 0]), Y8, 2).sectors == (3,)
+    assert top_heading(e + np.array([0, 1e-6, 0, 0, 0, 0, 0, 0]), Y8, 2).sectors == (3, 1)
+
+
+def test_every_sector_tied_is_no_preferred_direction():
+    for e in (np.ones(8), np.full(8, 0.1), np.full(4, 0.37)):
+        h = top_heading(e, sector_yaws(e.size), 2)
+        assert h.sectors == () and not h.defined
 
 
 def test_n_extract_one_and_three():
@@ -55,30 +74,34 @@ def test_n_extract_one_and_three():
     vec = lambda y: np.array([math.cos(y), math.sin(y)])
     b = (3 * vec(Y8[2]) + 2 * vec(Y8[6]) + 1 * vec(Y8[1])) / 6
     assert h.theta_rad == pytest.approx(math.atan2(b[1], b[0]))
-    # more sectors asked than exist: all of them, weights still n_extract + 1 - j
-    assert top_heading(np.array([1.0, 0.5]), sector_yaws(2), 5).sectors == (0, 1)
+    # More sectors asked than stand above the minimum: those that do, weights still n_extract + 1 − j.
+    h = top_heading(np.array([1.0, 0.5, 0.1]), sector_yaws(3), 5)
+    assert h.sectors == (0, 1)
+    b = (5 * vec(sector_yaws(3)[0]) + 4 * vec(sector_yaws(3)[1])) / 9
+    assert h.b == pytest.approx(tuple(b))
 
 
 def test_opposite_directions_the_heavier_wins():
-    y2 = sector_yaws(2)  # [π/2, −π/2]: left and right
-    h = top_heading(np.array([1.0, 0.5]), y2, 2)
+    y3 = np.array([math.pi / 2, -math.pi / 2, 0.0])  # left, right, and a no-evidence sector
+    h = top_heading(np.array([1.0, 0.5, 0.1]), y3, 2)
     assert h.b == pytest.approx((0.0, 1 / 3), abs=1e-12)
     assert h.theta_rad == pytest.approx(math.pi / 2)
 
 
 def test_theta_is_plus_pi_never_minus_pi():
     assert top_heading(np.array([1.0, 0.0]), np.array([math.pi, 0.0]), 1).theta_rad == pytest.approx(math.pi)
-    h = top_heading(np.array([1.0]), np.array([-math.pi]), 1)
+    h = top_heading(np.array([1.0, 0.1]), np.array([-math.pi, 0.0]), 1)
     assert h.theta_rad == pytest.approx(math.pi) and h.theta_rad > 0
     # straight behind, with b_y = -0.0 from rounding: still +π
-    assert top_heading(np.array([1.0, 1.0]), np.array([math.pi, -math.pi]), 2).theta_rad == pytest.approx(math.pi)
+    h = top_heading(np.array([1.0, 1.0, 0.1]), np.array([math.pi, -math.pi, 0.0]), 2)
+    assert h.theta_rad == pytest.approx(math.pi)
 
 
 def test_cancelling_vectors_have_no_direction():
     # weights 2 and 1 never cancel for two sectors, but three can: 3·b0 + 2·b1 + 1·b2 = 0
-    yaws = np.array([0.0, math.pi, math.pi])
-    h = top_heading(np.array([1.0, 0.9, 0.8]), yaws, 3)
-    assert not h.defined
+    yaws = np.array([0.0, math.pi, math.pi, 0.5])
+    h = top_heading(np.array([1.0, 0.9, 0.8, 0.1]), yaws, 3)
+    assert h.sectors == (0, 1, 2) and not h.defined
 
 
 def test_omni_mapping():

@@ -31,8 +31,8 @@ def model_args(tiny_clip, tiny_owlvit) -> list[str]:
     """``reflexnav up --args`` giving each scorer a tiny random model saved to disk (no hub here)."""
     clip = tiny_clip
     clip_args = f"--clip-model {clip.name} --clip-model-config {clip.config} --clip-pretrained {clip.checkpoint}"
-    detic_args = f"--detector-model {tiny_owlvit}"
-    return ["--args", f"clip={clip_args} --cpu-threads 1 --max-rate-hz 5", "--args", f"detic={detic_args} --max-rate-hz 2"]
+    detic_args = f"--owlvit-model {tiny_owlvit}"
+    return ["--args", f"clip={clip_args} --threads 1 --max-rate-hz 5", "--args", f"detic={detic_args} --max-rate-hz 2"]
 
 
 @pytest.fixture

@@ -84,3 +84,32 @@ def test_normalize_is_exactly_point_one_to_one(values, scale):
     else:
         assert a[np.argmax(s)] == 1.0 and a[np.argmin(s)] == 0.1
         assert np.all((a >= 0.1) & (a <= 1.0))
+
+
+# -- the revised floor rule: normalisation over the sectors with evidence --------------------
+def test_one_detected_sector_keeps_its_evidence():
+    # The old rule gave every empty sector the lowest non-empty s, so s = [0, 0, 0.9, 0, ...] came out all 1.0.
+    s = np.array([0.0, 0.0, 0.9, 0.0, 0.0, 0.0, 0.0, 0.0])
+    evidence = s > 0
+    assert normalize(s, evidence).tolist() == [0.1, 0.1, 1.0, 0.1, 0.1, 0.1, 0.1, 0.1]
+
+
+def test_all_empty_is_no_preference_and_all_equal_is_all_one():
+    assert normalize(np.zeros(8), np.zeros(8, dtype=bool)).tolist() == [1.0] * 8
+    s = np.array([0.4, 0.0, 0.4, 0.4])
+    assert normalize(s, np.array([True, False, True, True])).tolist() == [1.0, 0.1, 1.0, 1.0]
+    assert normalize(np.full(4, 0.4), np.ones(4, dtype=bool)).tolist() == [1.0] * 4
+
+
+def test_the_floor_rule_through_normalisation():
+    s = np.array([0.5, -7.0, 0.2, np.nan, 0.9, 3.0, 0.0, 0.3])  # values without evidence are ignored, NaN too
+    evidence = np.array([True, False, True, False, True, False, False, True])
+    a = normalize(s, evidence)
+    assert a[~evidence].tolist() == [0.1] * 4
+    assert a[evidence] == pytest.approx([0.1 + 0.9 * 0.3 / 0.7, 0.1, 1.0, 0.1 + 0.9 * 0.1 / 0.7])
+    assert a[2] == 0.1 and a[4] == 1.0  # exactly, like the plain rule
+    with pytest.raises(ValueError, match="non-finite"):
+        normalize(np.array([np.nan, 0.5]), np.array([True, True]))
+    with pytest.raises(ValueError, match="mask"):
+        normalize(np.zeros(4), np.zeros(3, dtype=bool))
+    assert normalize(s[evidence]).tolist() == a[evidence].tolist()  # all evidence = the paper's plain rule

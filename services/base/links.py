@@ -1,9 +1,11 @@
 """The base bridge's backends: how a Twist reaches a robot and its sensors come back.
 
-A backend is a :class:`Link`, built by the factory registered under its
-``--base`` name in :data:`BACKENDS`. The ROS factories import rosbags (via
-:mod:`services.base.ros`) only when called, so the dry run and ``--help``
-never need it.
+A backend is a :class:`Link`, registered in :data:`LINKS` under its
+``--base`` name with its configuration class
+(:mod:`services.base.configuration_links`) and its factory
+``factory(config, bus, sensors) -> Link``. The ROS factories import rosbags
+(via :mod:`services.base.ros`) only when called, so the dry run and
+``--help`` never need it.
 
 * ``none``: dry run; logs what it would send, no sensors.
 * ``ros1``: ``zenoh-bridge-ros1`` keys, ROS 1 serialisation.
@@ -13,18 +15,32 @@ never need it.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any, Callable, Coroutine, Protocol
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Coroutine, Protocol
 
 from common.bus import Bus, LatestSubscription, Publisher, Traffic
 from common.log import RateLimitedLog
 from common.messages import Message
+from common.registry import Registry
+from services.base.configuration_links import DryRunConfig, Ros1Config, Ros2Config
 from services.base.safety import Twist
 
 if TYPE_CHECKING:
     from services.base.ros import RosCodec
-    from services.base.service import Settings
 
 log = logging.getLogger("base")
+
+
+@dataclass(frozen=True)
+class SensorOptions:
+    """What the service tells every link about the robot's sensors."""
+
+    #: Laser pose in the base frame (a LaserScan does not carry it).
+    laser_x_m: float = 0.235
+    laser_y_m: float = 0.0
+    laser_yaw_rad: float = 0.0
+    #: ``header`` (the ROS stamp, receive time when unset) or ``receive``.
+    stamp_from: str = "header"
 
 
 class Link(Protocol):
@@ -68,27 +84,39 @@ async def _relay(sub: LatestSubscription[Message], out: Publisher) -> None:
 
 
 class RosLink:
-    """A Twist publisher and the scan/odom relays on one bridge's keys."""
+    """A Twist publisher and the scan/odom relays on one bridge's keys.
 
-    def __init__(self, bus: Bus, codec: RosCodec, settings: Settings, *, cmd_key: str, scan_key: str, odom_key: str) -> None:
+    ``scan_keys`` and ``odom_keys`` may hold several key expressions (the
+    ROS 1 bridge's two key forms); every one feeds the same bus key.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        codec: RosCodec,
+        sensors: SensorOptions,
+        *,
+        cmd_key: str,
+        scan_keys: tuple[str, ...],
+        odom_keys: tuple[str, ...],
+    ) -> None:
         from services.base.ros import SensorPose
 
         self.codec = codec
         self.target = cmd_key
-        self.cmd_key, self.scan_key, self.odom_key = cmd_key, scan_key, odom_key
-        pose = SensorPose(settings.laser_x_m, settings.laser_y_m, settings.laser_yaw_rad)
-        clock, stamp_from = bus.clock, settings.stamp_from
+        self.cmd_key, self.scan_keys, self.odom_keys = cmd_key, scan_keys, odom_keys
+        pose = SensorPose(sensors.laser_x_m, sensors.laser_y_m, sensors.laser_yaw_rad)
+        clock, stamp_from = bus.clock, sensors.stamp_from
         self._cmd = bus.publisher(cmd_key, Traffic.CONTROL)
+        scan_out = bus.publisher(bus.keys.sensors_scan, Traffic.DATA)
+        odom_out = bus.publisher(bus.keys.state_odom, Traffic.DATA)
         # The decoders run on zenoh's threads; a failure is counted, logged and dropped by the bus.
-        scan_sub = bus.subscribe_latest(
-            scan_key, lambda p: codec.decode_scan(p, now_ns=clock.time_ns(), pose=pose, stamp_from=stamp_from)
-        )
-        odom_sub = bus.subscribe_latest(
-            odom_key, lambda p: codec.decode_odom(p, now_ns=clock.time_ns(), stamp_from=stamp_from)
-        )
         self._feeds = [
-            (scan_sub, bus.publisher(bus.keys.sensors_scan, Traffic.DATA)),
-            (odom_sub, bus.publisher(bus.keys.state_odom, Traffic.DATA)),
+            (bus.subscribe_latest(k, lambda p: codec.decode_scan(p, now_ns=clock.time_ns(), pose=pose, stamp_from=stamp_from)), scan_out)
+            for k in scan_keys
+        ] + [
+            (bus.subscribe_latest(k, lambda p: codec.decode_odom(p, now_ns=clock.time_ns(), stamp_from=stamp_from)), odom_out)
+            for k in odom_keys
         ]
 
     def send(self, twist: Twist) -> None:
@@ -98,39 +126,40 @@ class RosLink:
         return [_relay(sub, out) for sub, out in self._feeds]
 
 
-def _ros1(settings: Settings, bus: Bus) -> RosLink:
+def ros1_link(config: Ros1Config, bus: Bus, sensors: SensorOptions) -> RosLink:
     from services.base.ros import LASER_SCAN, ODOMETRY, TWIST, Ros1Codec
 
     codec = Ros1Codec()
-    ns_in, ns_out = settings.ros1_bridge_namespace, settings.ros1_cmd_namespace_resolved
     return RosLink(
         bus,
         codec,
-        settings,
-        cmd_key=codec.topic_key(TWIST, settings.cmd_vel_topic, ns_out),
-        scan_key=codec.topic_key(LASER_SCAN, settings.scan_topic, ns_in),
-        odom_key=codec.topic_key(ODOMETRY, settings.odom_topic, ns_in),
+        sensors,
+        cmd_key=codec.topic_key(TWIST, config.cmd_vel_topic, config.cmd_chunk),
+        scan_keys=tuple(codec.topic_key(LASER_SCAN, config.scan_topic, c) for c in config.sensor_chunks),
+        odom_keys=tuple(codec.topic_key(ODOMETRY, config.odom_topic, c) for c in config.sensor_chunks),
     )
 
 
-def _ros2(settings: Settings, bus: Bus) -> RosLink:
+def ros2_link(config: Ros2Config, bus: Bus, sensors: SensorOptions) -> RosLink:
     from services.base.ros import Ros2Codec
 
-    ns = settings.ros2_namespace
+    ns = config.namespace
     return RosLink(
         bus,
         Ros2Codec(),
-        settings,
-        cmd_key=Ros2Codec.topic_key(settings.cmd_vel_topic, ns),
-        scan_key=Ros2Codec.topic_key(settings.scan_topic, ns),
-        odom_key=Ros2Codec.topic_key(settings.odom_topic, ns),
+        sensors,
+        cmd_key=Ros2Codec.topic_key(config.cmd_vel_topic, ns),
+        scan_keys=(Ros2Codec.topic_key(config.scan_topic, ns),),
+        odom_keys=(Ros2Codec.topic_key(config.odom_topic, ns),),
     )
 
 
-def _none(settings: Settings, bus: Bus) -> DryRunLink:
+def dry_run_link(config: DryRunConfig, bus: Bus, sensors: SensorOptions) -> DryRunLink:
     return DryRunLink()
 
 
-#: ``--base`` name → factory(settings, bus) → Link.
-BACKENDS: dict[str, Callable[[Settings, Bus], Link]] = {"none": _none, "ros1": _ros1, "ros2": _ros2}
-
+#: ``--base`` name → backend; built as ``LINKS.build(name, config, bus, sensors)``.
+LINKS = Registry("base backend")
+LINKS.add("none", DryRunConfig, "services.base.links:dry_run_link", "dry run: log what would be sent")
+LINKS.add("ros1", Ros1Config, "services.base.links:ros1_link", "zenoh-bridge-ros1, ROS 1 serialisation")
+LINKS.add("ros2", Ros2Config, "services.base.links:ros2_link", "zenoh-bridge-ros2dds, CDR")

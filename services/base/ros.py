@@ -1,9 +1,11 @@
 """ROS messages on the zenoh bridges' keys, serialised with ``rosbags``.
 
 ``zenoh-bridge-ros1`` carries raw ROS 1 serialised bytes under
-``{hex(type name)}/{md5}/{bridge namespace}/{topic without leading /}``;
+``{hex(type name)}/{md5}[/{bridge namespace}]/{topic without leading /}``
+(with or without the namespace chunk, by version and setting);
 ``zenoh-bridge-ros2dds`` carries CDR (with its 4-byte encapsulation header)
-under the ROS name without the leading slash, ``[<ns>/]<topic>``. The type
+under the ROS name without the leading slash, prefixed by the bridge's own
+namespace when it has one: ``[<ns>/]<topic>``. The type
 hex and the md5 come from rosbags' message definitions, never from a table.
 
 ``rosbags`` is imported only when a codec is built (so ``--help`` and the
@@ -201,10 +203,17 @@ class Ros1Codec(RosCodec):
         """The ROS 1 md5sum of ``typename``'s definition, computed by rosbags."""
         return self.types.generate_msgdef(typename)[1]
 
-    def topic_key(self, typename: str, topic: str, bridge_namespace: str) -> str:
-        """``{hex(type)}/{md5}/{bridge namespace}/{topic}``, the bridge's key for ``topic``."""
+    def topic_key(self, typename: str, topic: str, bridge_namespace: str = "") -> str:
+        """The bridge's key for ``topic``: ``{hex(type)}/{md5}[/{bridge namespace}]/{topic}``.
+
+        zenoh-bridge-ros1's two forms (``make_zenoh_key`` in its
+        ``topic_utilities.rs``): an empty ``bridge_namespace`` gives the form
+        without the chunk (``ros_mapping_format``), anything else the form
+        with it (``namespaced_ros_mapping_format``).
+        """
         type_hex = ros1_type_name(typename).encode().hex()
-        return f"{type_hex}/{self.md5(typename)}/{bridge_namespace}/{ros_name_key(topic)}"
+        chunk = f"{bridge_namespace}/" if bridge_namespace else ""
+        return f"{type_hex}/{self.md5(typename)}/{chunk}{ros_name_key(topic)}"
 
 
 class Ros2Codec(RosCodec):

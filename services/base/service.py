@@ -10,14 +10,17 @@ Publishes: with ``--base ros1|ros2`` ``geometry_msgs/Twist`` on the bridge's
            ``state/odom`` (Odom) converted from the robot's messages.
 Backends:  ``--base none`` (dry run: logs what it would send, the default),
            ``ros1`` (zenoh-bridge-ros1: ROS 1 serialisation under
-           ``{hex(type)}/{md5}/{bridge ns}/{topic}``), ``ros2``
-           (zenoh-bridge-ros2dds: CDR under ``[<ns>/]<topic>``).
+           ``{hex(type)}/{md5}[/{bridge ns}]/{topic}``), ``ros2``
+           (zenoh-bridge-ros2dds: CDR under ``[<ns>/]<topic>``); each
+           backend's own flags (``--ros1-*``, ``--ros2-*``) are in
+           :mod:`services.base.configuration_links`.
 Settings:  ``cmd_timeout_ms`` (500), ``publish_hz`` (20), ``max_linear_mps``
            (0.5), ``max_angular_radps`` (1.5), ``max_linear_accel_mps2``
-           (0.75, Fetch), ``max_angular_accel_radps2`` (3.0), topic names
-           (``/cmd_vel``, ``/base_scan``, ``/odom``), bridge namespaces, the
-           laser pose in the base frame (Fetch ``laser_link``: x 0.235 m),
-           ``stamp_from``; ``python -m services.base --help`` lists them all.
+           (0.75, Fetch), ``max_angular_accel_radps2`` (3.0), the laser pose
+           in the base frame (Fetch ``laser_link``: x 0.235 m), ``stamp_from``;
+           per backend the topic names (``/cmd_vel``, ``/base_scan``,
+           ``/odom``) and the bridge namespace; ``python -m services.base
+           --help`` lists them all.
 
 The safety rules live in :mod:`services.base.safety` (pure, tested on a fake
 clock); this module only wires them to the bus: commands and e-stop changes
@@ -32,8 +35,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import re
 from dataclasses import dataclass
+from typing import Any
 
 from common.bus import Bus, QueuedSubscription
 from common.clock import Clock, ticks
@@ -41,19 +44,16 @@ from common.estop import LatchedEStop
 from common.log import RateLimitedLog
 from common.messages import Velocity
 from common.settings import Settings as _Base
-from common.settings import SettingsError, setting
-from services.base.links import BACKENDS, Link
+from common.settings import SettingsError, backend, backend_config, setting
+from services.base.links import LINKS, Link, SensorOptions
 from services.base.safety import ZERO, CommandGate, Limits, Outcome, State, Twist
 
 log = logging.getLogger("base")
 
-_ROS_NAME = re.compile(r"^/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
-_KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
-
-
 @dataclass(frozen=True)
 class Settings(_Base):
-    base: str = setting("none", "robot backend: none (dry run), ros1, ros2", choices=tuple(BACKENDS))
+    base: str = backend(LINKS, "none", "robot backend: none (dry run), ros1 (zenoh-bridge-ros1), ros2 (zenoh-bridge-ros2dds)")
+    base_config: Any = backend_config("base")
     cmd_timeout_ms: int = setting(500, "a command older than this is stale: zero once, then silence", min=50, max=10_000)
     publish_hz: float = setting(
         20.0, "rate the current command is republished to the robot (Fetch zeroes after 0.25 s)", min=10.0, max=200.0
@@ -64,18 +64,6 @@ class Settings(_Base):
         0.75, "per-axis limit on the change of linear speed (Fetch: 0.75)", min=0.01, max=100.0
     )
     max_angular_accel_radps2: float = setting(3.0, "limit on the change of angular speed", min=0.01, max=100.0)
-    cmd_vel_topic: str = setting("/cmd_vel", "ROS topic of the base command (geometry_msgs/Twist)")
-    scan_topic: str = setting("/base_scan", "ROS topic of the laser (sensor_msgs/LaserScan); ROS 2 robots often use /scan")
-    odom_topic: str = setting("/odom", "ROS topic of the odometry (nav_msgs/Odometry)")
-    ros1_bridge_namespace: str = setting(
-        "*", "ros1: the bridge-namespace chunk of the bridge's keys to read sensors from ('*' = any bridge)"
-    )
-    ros1_cmd_namespace: str = setting(
-        "reflexnav",
-        "ros1: the concrete namespace chunk the command is published under while ros1_bridge_namespace is '*' "
-        "(a bridge with its default namespace matches any); otherwise ros1_bridge_namespace is used",
-    )
-    ros2_namespace: str = setting("", "ros2: ROS namespace prefixed to every topic key (empty: none)")
     laser_x_m: float = setting(0.235, "laser position x in the base frame (Fetch laser_link: 0.235)", min=-10.0, max=10.0)
     laser_y_m: float = setting(0.0, "laser position y in the base frame", min=-10.0, max=10.0)
     laser_yaw_rad: float = setting(0.0, "laser yaw in the base frame", min=-6.3, max=6.3)
@@ -90,22 +78,9 @@ class Settings(_Base):
             raise SettingsError(
                 f"cmd_timeout_ms: {self.cmd_timeout_ms} is shorter than one publish period ({period_ms:.1f} ms)"
             )
-        for name in ("cmd_vel_topic", "scan_topic", "odom_topic"):
-            if not _ROS_NAME.match(getattr(self, name)):
-                raise SettingsError(f"{name}: {getattr(self, name)!r} is not a ROS topic name like /cmd_vel")
-        if self.ros1_bridge_namespace != "*" and not _KEY_CHUNK.match(self.ros1_bridge_namespace):
-            raise SettingsError(
-                f"ros1_bridge_namespace: {self.ros1_bridge_namespace!r} must be '*' or one chunk of letters, digits, '_.-'"
-            )
-        if not _KEY_CHUNK.match(self.ros1_cmd_namespace):
-            raise SettingsError(f"ros1_cmd_namespace: {self.ros1_cmd_namespace!r} must be one chunk of letters, digits, '_.-'")
-        if self.ros2_namespace.strip("/") and not _ROS_NAME.match(self.ros2_namespace):
-            raise SettingsError(f"ros2_namespace: {self.ros2_namespace!r} is not a ROS namespace like /fetch1")
 
-    @property
-    def ros1_cmd_namespace_resolved(self) -> str:
-        """The concrete chunk the ROS 1 command key carries."""
-        return self.ros1_cmd_namespace if self.ros1_bridge_namespace == "*" else self.ros1_bridge_namespace
+    def sensors(self) -> SensorOptions:
+        return SensorOptions(self.laser_x_m, self.laser_y_m, self.laser_yaw_rad, self.stamp_from)
 
     def limits(self) -> Limits:
         return Limits(
@@ -120,7 +95,7 @@ class Settings(_Base):
 
 def open_link(settings: Settings, bus: Bus) -> Link:
     """Build the configured backend (raises with an install hint when rosbags is missing)."""
-    return BACKENDS[settings.base](settings, bus)
+    return LINKS.build(settings.base, settings.base_config, bus, settings.sensors())
 
 
 class Bridge:
@@ -134,6 +109,7 @@ class Bridge:
         self.sent = 0
         self._state = self.gate.state
         self._warn = RateLimitedLog(log)
+        self._clamp_noted = False
 
     def send(self, twist: Twist) -> None:
         try:
@@ -156,6 +132,18 @@ class Bridge:
             outcome = self.gate.on_command(got.msg, self.clock.monotonic_ns())
             if outcome is Outcome.REJECTED_NON_FINITE:
                 self._warn.warning("nonfinite", "rejected a non-finite command", key=got.key, rejected=self.gate.rejected)
+            elif outcome is Outcome.ACCEPTED and not self._clamp_noted:
+                self._note_clamp(got.msg)
+
+    def _note_clamp(self, cmd: Velocity) -> None:
+        """Say once, naming both limits, when commands ask for more than this base allows."""
+        asked = max(abs(cmd.linear_x_mps), abs(cmd.linear_y_mps))
+        if asked > self.settings.max_linear_mps:
+            self._clamp_noted = True
+            log.warning(
+                "commanded speed is above this base's limit: clamped (raise --max-linear-mps to allow more; Fetch: up to 1.0)",
+                extra={"fields": {"commanded_mps": round(asked, 3), "max_linear_mps": self.settings.max_linear_mps}},
+            )
 
     def apply_estop(self, estop: LatchedEStop) -> None:
         """Mirror the latched state into the gate; an engaging e-stop is sent at once."""

@@ -27,6 +27,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from common.cliparse import Command, Parser
 from services.camera.align import MODELS, REFERENCES, ControlPoints, fit_warps, unwarp
 from services.camera.calibration import LENS_NAMES, Calibration, CalibrationError, fit_vignetting
 from services.camera.stitch import BandGeometry, band_maker
@@ -119,7 +120,7 @@ def cmd_stitch(args: argparse.Namespace) -> int:
 
 
 def build_parser(prog: str = "python -m services.camera calibrate") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(prog=prog, description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
     def with_calibration(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -168,6 +169,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m services.came
         print(f"calibrate {args.command}: {exc}", file=sys.stderr)
         return 2
 
+
+#: ``reflexnav calibrate`` (registered in pyproject.toml's ``reflexnav.commands`` entry points).
+COMMAND = Command("calibrate", "make and check the camera's calibration file (python -m services.camera calibrate)", main)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -9,6 +9,8 @@ Publishes: ``frames/equirect`` (Frame, latest-only: the newest frame at up
            ``frames/fisheye`` (Frame, JPEG of the raw camera frame) at
            ``fisheye_rate_hz`` when that is above 0, for debugging.
 Settings:  see :class:`Settings` or ``python -m services.camera --help``;
+           each source kind's own flags (``--uvc-*``, ``--video-*``,
+           ``--images-*``, ``--synthetic-*``) are in configuration_sources.py;
            the calibration file format is in docs/camera.md.
 
 A dual-fisheye frame is stitched to the band with maps precomputed from the
@@ -31,6 +33,8 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -40,9 +44,19 @@ from common.clock import Backoff, RateCap
 from common.log import RateLimitedLog
 from common.messages import ENCODINGS, Frame
 from common.settings import Settings as _Base
-from common.settings import SettingsError, setting
+from common.settings import SettingsError, backend, backend_config, setting
 from services.camera.calibration import Calibration, CalibrationError
-from services.camera.sources import Grabbed, Grabber, SourceEnded, SourceError, SourceOptions, make_source, parse_source
+from services.camera.sources import (
+    SOURCES,
+    Grabbed,
+    Grabber,
+    SourceContext,
+    SourceEnded,
+    SourceError,
+    make_source,
+    precheck_source,
+    source_kind,
+)
 from services.camera.stitch import BandGeometry, EquirectResampler, FisheyeStitcher, FrameSizeError, Passthrough, band_maker
 
 log = logging.getLogger("camera")
@@ -52,9 +66,11 @@ TWO_PI = 2 * math.pi
 
 @dataclass(frozen=True)
 class Settings(_Base):
-    source: str = setting(
-        "synthetic", "frame source: synthetic | uvc:N | uvc:/dev/videoN | video:FILE | images:DIR_OR_GLOB | a path"
+    source: str = backend(
+        SOURCES, "synthetic", "frame source: synthetic | uvc:N | uvc:/dev/videoN | video:FILE | images:DIR_OR_GLOB | a path",
+        select=source_kind,
     )
+    source_config: Any = backend_config("source")
     input: str = setting(
         "fisheye", "what a camera/file source gives: fisheye (dual fisheye, stitched) or equirect (a panorama)",
         choices=("fisheye", "equirect"),
@@ -69,19 +85,17 @@ class Settings(_Base):
     max_rate_hz: float = setting(15.0, "publishing rate cap", min=0.1, max=240.0)
     encoding: str = setting("rgb8", "frame encoding: rgb8 on one host, jpeg across hosts", choices=ENCODINGS)
     jpeg_quality: int = setting(90, "JPEG quality when encoding is jpeg", min=1, max=100)
-    fps: float = setting(0.0, "playback rate of files and image folders; 0 = a video's own rate (images: 30)", min=0.0, max=1000.0)
-    loop: bool = setting(False, "restart a video file at its end (image folders always loop)")
-    capture_width: int = setting(2176, "UVC mode width (Insta360 Air: 1472, 2176, 3008)", min=16, max=16384)
-    capture_height: int = setting(1088, "UVC mode height (Insta360 Air: 736, 1088, 1504)", min=16, max=16384)
-    capture_fps: float = setting(30.0, "UVC frame rate to ask for", min=1.0, max=240.0)
     fisheye_rate_hz: float = setting(0.0, "also publish the raw frame as JPEG on frames/fisheye at this rate; 0 = off", min=0.0, max=60.0)
     retry_max_s: float = setting(5.0, "longest wait between attempts to reopen a live device", min=0.05, max=300.0)
 
     def check(self) -> None:
+        # A file that is missing, or a folder without images, is refused here: before the bus connects.
         try:
-            parse_source(self.source)
-        except ValueError as exc:
+            precheck_source(self.source)
+        except SourceError as exc:
             raise SettingsError(f"source: {exc}") from None
+        if self.calibration and not Path(self.calibration).expanduser().is_file():
+            raise SettingsError(f"calibration: no such file: {self.calibration}")
         try:
             self.band()
         except ValueError as exc:
@@ -90,18 +104,8 @@ class Settings(_Base):
     def band(self) -> BandGeometry:
         return BandGeometry(self.width, self.height, None if self.band_row_start < 0 else self.band_row_start)
 
-    def source_options(self) -> SourceOptions:
-        return SourceOptions(
-            kind=self.input,
-            fps=self.fps,
-            loop=self.loop,
-            capture_width=self.capture_width,
-            capture_height=self.capture_height,
-            capture_fps=self.capture_fps,
-            band_width=self.width,
-            band_height=self.height,
-            synthetic_rate_hz=self.max_rate_hz,
-        )
+    def source_context(self) -> SourceContext:
+        return SourceContext(kind=self.input, band_width=self.width, band_height=self.height)
 
     def load_calibration(self) -> Calibration:
         return Calibration.load(self.calibration) if self.calibration else Calibration()
@@ -245,7 +249,7 @@ def _fatal(what: str, exc: Exception) -> SystemExit:
 async def main(settings: Settings, bus: Bus) -> None:
     try:
         calibration = settings.load_calibration()
-        source = make_source(settings.source, settings.source_options())
+        source = make_source(settings.source, settings.source_config, settings.source_context())
     except (CalibrationError, SourceError) as exc:
         raise _fatal("camera cannot start", exc) from None
     pipeline = Pipeline(settings, calibration, source.name, source.kind)

@@ -7,7 +7,9 @@
 ``video:FILE`` or a video file path     :class:`VideoSource`, any file OpenCV/FFmpeg reads
 ``images:DIR|GLOB`` or a dir/glob/image :class:`ImageSource`, image files in name order, looping
 
-Every source gives HxWx3 uint8 frames in OpenCV's BGR order; ``read`` blocks
+Each kind is an entry of :data:`SOURCES` with its own config
+(:mod:`services.camera.configuration_sources`). Every source gives HxWx3
+uint8 frames in OpenCV's BGR order; ``read`` blocks
 until the next frame. Failures are :class:`SourceError` with a message that
 names the source; the end of a finite source is :class:`SourceEnded`. A
 ``live`` source (a device) is reopened with backoff by :class:`Grabber`; any
@@ -28,13 +30,15 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Any, Callable, Protocol
 
 import cv2
 import numpy as np
 
 from common.clock import Backoff, Clock, SystemClock
 from common.log import RateLimitedLog
+from common.registry import Registry
+from services.camera.configuration_sources import ImagesConfig, SyntheticConfig, UvcConfig, VideoConfig
 
 log = logging.getLogger("camera")
 
@@ -69,18 +73,13 @@ class Source(Protocol):
 
 
 @dataclass(frozen=True)
-class SourceOptions:
-    """What the service's settings say about sources (flags live in service.Settings)."""
+class SourceContext:
+    """What the service tells every source besides its own config."""
 
+    #: What a camera or file gives: ``fisheye`` (dual fisheye, stitched) or ``equirect`` (a panorama).
     kind: str = "fisheye"
-    fps: float = 0.0
-    loop: bool = False
-    capture_width: int = 2176
-    capture_height: int = 1088
-    capture_fps: float = 30.0
     band_width: int = 2000
     band_height: int = 500
-    synthetic_rate_hz: float = 15.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -94,10 +93,10 @@ class SyntheticSource:
     live = False
     kind = "band"
 
-    def __init__(self, arg: str, opts: SourceOptions) -> None:
+    def __init__(self, config: SyntheticConfig, arg: str, ctx: SourceContext) -> None:
         self.name = "synthetic"
-        self.period_s = 1.0 / (opts.fps or opts.synthetic_rate_hz)
-        self._size = (opts.band_width, opts.band_height)
+        self.period_s = 1.0 / config.rate_hz
+        self._size = (ctx.band_width, ctx.band_height)
         self._band = None
         self._t0 = 0.0
 
@@ -122,14 +121,19 @@ class UvcSource:
     live = True
     period_s = None
 
-    def __init__(self, arg: str, opts: SourceOptions) -> None:
-        if not arg:
-            raise SourceError("uvc: give a device, e.g. uvc:0 or uvc:/dev/video0")
+    def __init__(self, config: UvcConfig, arg: str, ctx: SourceContext) -> None:
+        self.precheck(arg)
         self.device: int | str = int(arg) if arg.isdigit() else arg
         self.name = f"uvc:{arg}"
-        self.kind = opts.kind
-        self._opts = opts
+        self.kind = ctx.kind
+        self._config = config
         self._cap: cv2.VideoCapture | None = None
+
+    @staticmethod
+    def precheck(arg: str) -> None:
+        """What can be refused before opening: a missing device name (a missing device is retried)."""
+        if not arg:
+            raise SourceError("uvc: give a device, e.g. uvc:0 or uvc:/dev/video0")
 
     def _path(self) -> str:
         return f"/dev/video{self.device}" if isinstance(self.device, int) else str(self.device)
@@ -144,17 +148,17 @@ class UvcSource:
         if not cap.isOpened():
             cap.release()
             raise SourceError(f"{self.name}: {path} exists but cannot be opened (permissions? in use by another process?)")
-        o = self._opts
+        c = self._config
         cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
-        cap.set(cv2.CAP_PROP_FRAME_WIDTH, o.capture_width)
-        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, o.capture_height)
-        cap.set(cv2.CAP_PROP_FPS, o.capture_fps)
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, c.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height)
+        cap.set(cv2.CAP_PROP_FPS, c.rate_hz)
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # newest frame, not a queue of old ones
         got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-        if got != (o.capture_width, o.capture_height):
+        if got != (c.width, c.height):
             log.warning(
                 "device mode differs from the request",
-                extra={"fields": {"source": self.name, "asked": f"{o.capture_width}x{o.capture_height}", "got": f"{got[0]}x{got[1]}"}},
+                extra={"fields": {"source": self.name, "asked": f"{c.width}x{c.height}", "got": f"{got[0]}x{got[1]}"}},
             )
         self._cap = cap
 
@@ -177,22 +181,30 @@ class VideoSource:
 
     live = False
 
-    def __init__(self, arg: str, opts: SourceOptions) -> None:
+    def __init__(self, config: VideoConfig, arg: str, ctx: SourceContext) -> None:
         if not arg:
             raise SourceError("video: give a file, e.g. video:recording.mp4")
         self.path = Path(arg)
         self.name = f"video:{arg}"
-        self.kind = opts.kind
-        self._opts = opts
+        self.kind = ctx.kind
+        self._config = config
         self._cap: cv2.VideoCapture | None = None
         self.period_s: float | None = None
         self.frames_read = 0
 
+    @staticmethod
+    def precheck(arg: str) -> None:
+        """Refuse, before the bus connects, a file that is missing or unreadable."""
+        if not arg:
+            raise SourceError("video: give a file, e.g. video:recording.mp4")
+        path = Path(arg).expanduser()
+        if not path.is_file():
+            raise SourceError(f"video:{arg}: no such file")
+        if not os.access(path, os.R_OK):
+            raise SourceError(f"video:{arg}: not readable (permissions)")
+
     def open(self) -> None:
-        if not self.path.is_file():
-            raise SourceError(f"{self.name}: no such file")
-        if not os.access(self.path, os.R_OK):
-            raise SourceError(f"{self.name}: not readable (permissions)")
+        self.precheck(str(self.path))
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
             cap.release()
@@ -202,7 +214,7 @@ class VideoSource:
             cap.release()
             raise SourceError(f"{self.name}: no decodable frame (unreadable or empty video)")
         native = cap.get(cv2.CAP_PROP_FPS)
-        fps = self._opts.fps or (native if native and 0 < native <= 1000 else 30.0)
+        fps = self._config.rate_hz or (native if native and 0 < native <= 1000 else 30.0)
         self.period_s = 1.0 / fps
         self._cap = cap
         self._pending: np.ndarray | None = first
@@ -214,7 +226,7 @@ class VideoSource:
         frame, self._pending = self._pending, None
         if frame is None:
             ok, frame = self._cap.read()
-            if (not ok or frame is None) and self._opts.loop:
+            if (not ok or frame is None) and self._config.loop:
                 self._cap.release()  # reopening rewinds every container; seeking does not
                 self._cap = cv2.VideoCapture(str(self.path))
                 ok, frame = self._cap.read()
@@ -240,27 +252,31 @@ class ImageSource:
 
     live = False
 
-    def __init__(self, arg: str, opts: SourceOptions) -> None:
+    def __init__(self, config: ImagesConfig, arg: str, ctx: SourceContext) -> None:
         if not arg:
             raise SourceError("images: give a folder, a glob or a file, e.g. images:frames/*.jpg")
         self.pattern = arg
         self.name = f"images:{arg}"
-        self.kind = opts.kind
-        self.period_s = 1.0 / (opts.fps or 30.0)
+        self.kind = ctx.kind
+        self.period_s = 1.0 / config.rate_hz
         self.paths: list[Path] = []
         self._next = 0
         self._bad: set[Path] = set()
         self._warn = RateLimitedLog(log)
 
     def _list(self) -> list[Path]:
-        p = Path(self.pattern)
-        if p.is_dir():
-            return sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES and q.is_file())
-        if _is_glob(self.pattern):
-            return sorted(Path(q) for q in glob.glob(self.pattern) if Path(q).is_file())
-        if p.is_file():
-            return [p]
-        raise SourceError(f"{self.name}: no such folder or file")
+        paths = _list_images(self.pattern)
+        if paths is None:
+            raise SourceError(f"{self.name}: no such folder or file")
+        return paths
+
+    @classmethod
+    def precheck(cls, arg: str) -> None:
+        """Refuse, before the bus connects, a folder, glob or file with no image in it."""
+        if not arg:
+            raise SourceError("images: give a folder, a glob or a file, e.g. images:frames/*.jpg")
+        if not _list_images(arg):
+            raise SourceError(f"images:{arg}: no image files ({', '.join(IMAGE_SUFFIXES)})")
 
     def open(self) -> None:
         self.paths = self._list()
@@ -292,13 +308,24 @@ def _is_glob(s: str) -> bool:
     return any(ch in s for ch in "*?[")
 
 
-#: ``--source`` scheme → source class (backends by registry).
-SOURCES: dict[str, Callable[[str, SourceOptions], Source]] = {
-    "synthetic": SyntheticSource,
-    "uvc": UvcSource,
-    "video": VideoSource,
-    "images": ImageSource,
-}
+def _list_images(pattern: str) -> list[Path] | None:
+    """The files of a folder, glob or single file, in name order; None when the pattern names nothing."""
+    p = Path(pattern).expanduser()
+    if p.is_dir():
+        return sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES and q.is_file())
+    if _is_glob(pattern):
+        return sorted(Path(q) for q in glob.glob(os.path.expanduser(pattern)) if Path(q).is_file())
+    if p.is_file():
+        return [p]
+    return None
+
+
+#: ``--source`` kind → source class and its config (backends by registry).
+SOURCES = Registry("camera source")
+SOURCES.add("synthetic", SyntheticConfig, "services.camera.sources:SyntheticSource", "a rendered band, no camera needed")
+SOURCES.add("uvc", UvcConfig, "services.camera.sources:UvcSource", "a V4L2/UVC device in MJPEG (the Insta360 Air)")
+SOURCES.add("video", VideoConfig, "services.camera.sources:VideoSource", "a video file OpenCV/FFmpeg reads")
+SOURCES.add("images", ImagesConfig, "services.camera.sources:ImageSource", "image files in name order, looping")
 
 _SCHEME = re.compile(r"^([a-z]+):(.*)$")
 
@@ -317,16 +344,30 @@ def parse_source(spec: str) -> tuple[str, str]:
     if m and m.group(1) in SOURCES:
         return m.group(1), m.group(2)
     if m and len(m.group(1)) > 1:  # "c:..." could be a Windows drive; longer words are typos
-        raise ValueError(f"source {spec!r}: unknown kind {m.group(1)!r}; one of {', '.join(SOURCES)}")
+        raise ValueError(f"source {spec!r}: unknown kind {m.group(1)!r}; one of {', '.join(SOURCES.names())}")
     p = Path(spec)
     if p.is_dir() or _is_glob(spec) or p.suffix.lower() in IMAGE_SUFFIXES:
         return "images", spec
     return "video", spec
 
 
-def make_source(spec: str, opts: SourceOptions) -> Source:
+def source_kind(spec: str) -> str:
+    """The registry entry ``--source spec`` selects (ValueError when none)."""
+    return parse_source(spec)[0]
+
+
+def precheck_source(spec: str) -> None:
+    """Refuse what can be refused before anything opens (a missing file, an empty folder): SourceError."""
     scheme, arg = parse_source(spec)
-    return SOURCES[scheme](arg, opts)
+    check = getattr(SOURCES[scheme].load(), "precheck", None)
+    if check is not None:
+        check(arg)
+
+
+def make_source(spec: str, config: Any = None, ctx: SourceContext | None = None) -> Source:
+    """The source ``spec`` names, with its own ``config`` (its kind's config class; None = its defaults)."""
+    scheme, arg = parse_source(spec)
+    return SOURCES.build(scheme, config if config is not None else SOURCES[scheme].config(), arg, ctx or SourceContext())
 
 
 # ---------------------------------------------------------------------------------------

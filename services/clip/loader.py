@@ -36,7 +36,14 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
+
+from common.libraries import download_progress, route_library_logs
+from common.scorer import ModelUnavailable
+
+if TYPE_CHECKING:
+    from services.clip.backend import ClipContext
+    from services.clip.configuration_open_clip import OpenClipConfig
 
 RANDOM = "random"
 WEIGHT_SUFFIXES = (".bin", ".pt", ".pth", ".safetensors")
@@ -70,7 +77,7 @@ To provide the weights without network access, either:
 log = logging.getLogger("clip.loader")
 
 
-class ModelLoadError(RuntimeError):
+class ModelLoadError(ModelUnavailable):
     """The model or its weights could not be loaded; the message says why and what to do."""
 
 
@@ -93,7 +100,7 @@ def resolve_weights(pretrained: str, model_name: str = "ViT-B-32") -> WeightsSou
     """Classify ``--clip-pretrained`` (see the module docstring); raises ModelLoadError."""
     value = pretrained.strip()
     if not value:
-        raise ModelLoadError("clip_pretrained is empty: give a pretrained tag (e.g. openai), a local file or folder, or 'random'")
+        raise ModelLoadError("--clip-pretrained is empty: give a pretrained tag (e.g. openai), a local file or folder, or 'random'")
     if value == RANDOM:
         return WeightsSource("random", value)
     path = Path(value).expanduser()
@@ -104,7 +111,7 @@ def resolve_weights(pretrained: str, model_name: str = "ViT-B-32") -> WeightsSou
             # open_clip would quietly build a random model from a config folder without weights.
             if not any(p.is_file() and p.suffix in HUB_FOLDER_SUFFIXES for p in path.iterdir()):
                 raise ModelLoadError(
-                    f"clip_pretrained folder {path} has {HUB_CONFIG} but no weights "
+                    f"--clip-pretrained folder {path} has {HUB_CONFIG} but no weights "
                     f"(a {', '.join(HUB_FOLDER_SUFFIXES)} file such as open_clip_pytorch_model.bin)\n"
                     + OFFLINE_HINT.format(model=model_name, tag="openai")
                 )
@@ -116,9 +123,9 @@ def resolve_weights(pretrained: str, model_name: str = "ViT-B-32") -> WeightsSou
         if len(found) == 1:
             return WeightsSource("file", str(found[0]))
         what = "no checkpoint" if not found else f"several checkpoints ({', '.join(p.name for p in found)})"
-        raise ModelLoadError(f"clip_pretrained folder {path} has no {HUB_CONFIG} and {what}: pass the checkpoint file itself")
+        raise ModelLoadError(f"--clip-pretrained folder {path} has no {HUB_CONFIG} and {what}: pass the checkpoint file itself")
     if looks_like_path(value):
-        raise ModelLoadError(f"clip_pretrained: no such file or folder: {path}\n" + OFFLINE_HINT.format(model=model_name, tag="openai"))
+        raise ModelLoadError(f"--clip-pretrained: no such file or folder: {path}\n" + OFFLINE_HINT.format(model=model_name, tag="openai"))
     return WeightsSource("tag", value)
 
 
@@ -127,13 +134,13 @@ def read_model_config(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
     try:
         obj = json.loads(Path(path).expanduser().read_text())
     except (OSError, ValueError) as exc:
-        raise ModelLoadError(f"clip_model_config {path}: cannot read it as JSON ({exc})") from None
+        raise ModelLoadError(f"--clip-model-config {path}: cannot read it as JSON ({exc})") from None
     if not isinstance(obj, dict):
-        raise ModelLoadError(f"clip_model_config {path}: expected a JSON object")
+        raise ModelLoadError(f"--clip-model-config {path}: expected a JSON object")
     model_cfg, preprocess_cfg = (obj["model_cfg"], obj.get("preprocess_cfg", {})) if "model_cfg" in obj else (obj, {})
     missing = [k for k in ("embed_dim", "vision_cfg", "text_cfg") if k not in model_cfg]
     if missing:
-        raise ModelLoadError(f"clip_model_config {path}: not an open_clip model config (missing {', '.join(missing)})")
+        raise ModelLoadError(f"--clip-model-config {path}: not an open_clip model config (missing {', '.join(missing)})")
     return model_cfg, preprocess_cfg
 
 
@@ -150,38 +157,28 @@ class LoadedClip:
 
 
 def resolve_device(device: str, precision: str) -> tuple[Any, Any, str]:
-    """(torch.device, input dtype, open_clip precision) for the settings' ``device``/``precision``."""
+    """(torch.device, input dtype, open_clip precision) for ``--device``/``--precision`` (common.runtime)."""
     import torch
 
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
+    from common.runtime import resolve_device as pick_device
+    from common.runtime import resolve_precision, torch_dtype
+
+    dev = torch.device(pick_device(device))
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ModelLoadError(f"device {device}: CUDA is not available here (use --device cpu or auto)")
-    if precision == "auto":
-        precision = "fp16" if dev.type == "cuda" else "fp32"
-    if precision == "fp16" and dev.type != "cuda":
-        raise ModelLoadError("precision fp16 needs a CUDA device (use fp32 or bf16 on the CPU)")
-    dtype = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}[precision]
-    return dev, dtype, precision
-
-
-class _BelowWarning(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return record.levelno >= logging.WARNING
+    try:
+        precision = resolve_precision(precision, str(dev))
+    except ValueError as exc:
+        raise ModelLoadError(str(exc)) from None
+    return dev, torch_dtype(precision), precision
 
 
 @contextlib.contextmanager
-def _open_clip_info_muted() -> Iterator[None]:
-    """Drop open_clip's step-by-step INFO lines while it builds the model.
-
-    open_clip logs on the root logger itself (``logging.info``); a filter on
-    the root logger sees only records logged there, so every other logger,
-    and open_clip's warnings, still come through. The service logs its own
-    one-line summary of what was loaded.
-    """
+def _root_info_muted() -> Iterator[None]:
+    """Drop INFO records logged on the root logger itself (open_clip 2.x's ``logging.info``) while building."""
     root = logging.getLogger()
-    quiet = _BelowWarning()
+    quiet = logging.Filter()
+    quiet.filter = lambda record: record.levelno >= logging.WARNING  # type: ignore[method-assign]
     root.addFilter(quiet)
     try:
         yield
@@ -202,7 +199,7 @@ def load_open_clip(
     source = resolve_weights(pretrained, model_name)
     if model_config and source.kind == "tag":
         raise ModelLoadError(
-            f"clip_model_config is set, so clip_pretrained must be a local checkpoint or '{RANDOM}', not the hub tag {source.value!r}"
+            f"--clip-model-config is set, so --clip-pretrained must be a local checkpoint or '{RANDOM}', not the hub tag {source.value!r}"
         )
     try:
         import open_clip
@@ -212,12 +209,16 @@ def load_open_clip(
     dev, dtype, oc_precision = resolve_device(device, precision)
     kwargs: dict[str, Any] = {"precision": oc_precision, "device": dev, "cache_dir": cache_dir or None}
 
-    with tempfile.TemporaryDirectory(prefix="reflexnav-clip-") as tmp, _open_clip_info_muted():
+    # open_clip logs each build step at INFO (on the root logger in 2.x, on ``open_clip.*`` in 4.x) and the
+    # hub prints its retries twice: route both through our one handler, warnings only; the service logs its
+    # own one-line summary. A download without a terminal logs its progress.
+    route_library_logs()
+    with tempfile.TemporaryDirectory(prefix="reflexnav-clip-") as tmp, _root_info_muted(), download_progress():
         if model_config:
             model_cfg, preprocess_cfg = read_model_config(model_config)
             registered = open_clip.get_model_config(model_name)
             if registered is not None and registered != model_cfg:
-                log.warning("clip_model_config replaces a registered architecture", extra={"fields": {"model": model_name}})
+                log.warning("--clip-model-config replaces a registered architecture", extra={"fields": {"model": model_name}})
             # open_clip names a registered config by its file name; write it under --clip-model's.
             (Path(tmp) / f"{model_name}.json").write_text(json.dumps(model_cfg))
             open_clip.add_model_config(tmp)
@@ -230,7 +231,7 @@ def load_open_clip(
             arch = model_name
             if open_clip.get_model_config(model_name) is None and not model_name.startswith(("hf-hub:", "local-dir:")):
                 raise ModelLoadError(
-                    f"clip_model {model_name!r} is not an open_clip architecture (see open_clip.list_models(), "
+                    f"--clip-model {model_name!r} is not an open_clip architecture (see open_clip.list_models(), "
                     "e.g. ViT-B-32, ViT-S-32), and no --clip-model-config FILE describes it"
                 )
             create_args = (model_name, None if source.kind == "random" else source.value)
@@ -238,7 +239,7 @@ def load_open_clip(
                 tags = open_clip.list_pretrained_tags_by_model(model_name)
                 if source.value not in tags:
                     raise ModelLoadError(
-                        f"clip_pretrained {source.value!r} is neither a local file/folder nor a pretrained tag of "
+                        f"--clip-pretrained {source.value!r} is neither a local file/folder nor a pretrained tag of "
                         f"{model_name} (tags: {', '.join(tags) or 'none'})\n" + OFFLINE_HINT.format(model=model_name, tag="openai")
                     )
                 # OpenAI's weights were trained with QuickGELU; the plain config would run them wrong.
@@ -254,7 +255,7 @@ def load_open_clip(
                 f"cannot load CLIP {arch} with weights {source.describe()!r}: {type(exc).__name__}: {str(exc)[:600]}\n{hint}"
             ) from None
     if source.kind == "random":
-        log.warning("CLIP has random weights (clip_pretrained=random): its scores mean nothing")
+        log.warning("CLIP has random weights (--clip-pretrained random): its scores mean nothing")
     model.eval()
     context_length = int(getattr(model, "context_length", 0) or getattr(tokenizer, "context_length", 77))
     return LoadedClip(
@@ -265,3 +266,20 @@ def load_open_clip(
         dtype=dtype,
         context_length=context_length,
     )
+
+
+def build(config: OpenClipConfig, context: ClipContext) -> Any:
+    """The ``open_clip`` entry of :data:`services.clip.backend.CLIP_BACKENDS`: a warmed-up ClipSectorModel."""
+    loaded = load_open_clip(
+        config.model,
+        config.pretrained,
+        model_config=config.model_config,
+        cache_dir=config.cache_dir,
+        device=context.device,
+        precision=context.precision,
+    )
+    from services.clip.model import ClipSectorModel
+
+    model = ClipSectorModel.from_loaded(loaded, n_split=context.n_split, overlap=context.overlap, fit=context.fit)
+    model.warm_up()
+    return model

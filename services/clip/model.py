@@ -92,6 +92,15 @@ class ClipSectorModel:
             context_length=loaded.context_length,
         )
 
+    def describe(self) -> dict[str, str]:
+        """Where and how it runs, for the service's start-up log line."""
+        return {
+            "device": str(self.device),
+            "dtype": str(self.dtype).removeprefix("torch."),
+            "input": "x".join(map(str, self.input_hw)),
+            "fit": self.fit,
+        }
+
     # -- text ----------------------------------------------------------------------------
     def prepare(self, text: str) -> None:
         """Make ``text`` the instruction that :meth:`score` compares against (cached per text)."""

@@ -7,24 +7,36 @@ heavy stack when it is constructed.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Protocol, Sequence
 
 import numpy as np
+
+from common.scorer import ModelUnavailable
 
 if TYPE_CHECKING:
     from services.detic.vocabulary import Vocabulary
 
-DEVICE_PATTERN = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
-
-
 Box = tuple[float, float, float, float]
 
 
-class ModelUnavailable(RuntimeError):
-    """A model (or the library it needs) cannot be loaded; the message says how to provide it."""
+@dataclass(frozen=True)
+class DetectorContext:
+    """What the service gives every detector factory beside the detector's own config."""
+
+    vocabulary: Vocabulary
+    #: A resolved torch device string (``cpu``, ``cuda:0``, ...).
+    device: str = "cpu"
+    #: ``--precision`` as given (common.runtime.resolve_precision resolves it for the device).
+    precision: str = "auto"
+    #: The service's bus, for stand-ins that read it (the simulator's oracle); None outside a service.
+    bus: Any = None
+
+
+def looks_local(value: str) -> bool:
+    """A path rather than a hub name ('org/model' is a hub name)."""
+    return value.startswith(("/", "./", "../", "~")) or (value != "" and len(Path(value).parts) > 2)
 
 
 @dataclass(frozen=True)
@@ -78,17 +90,6 @@ def short_model_name(model: str) -> str:
     """A model's name for ``Scores.model`` and logs: a local folder's last component, a hub name as is."""
     path = Path(model).expanduser()
     return path.name if path.is_dir() else model
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` → ``cuda`` when torch sees a GPU, else ``cpu``; anything else as given (validated)."""
-    if not DEVICE_PATTERN.match(device):
-        raise ValueError(f"device {device!r}: expected auto, cpu, mps, cuda or cuda:N")
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def select_detections(labels: np.ndarray, scores: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

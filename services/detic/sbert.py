@@ -22,6 +22,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from common.libraries import download_progress, route_library_logs
 from services.detic.backend import ModelUnavailable, short_model_name
 
 log = logging.getLogger("detic.sbert")
@@ -54,8 +55,10 @@ class SentenceEncoder:
                 f"the Detic scorer needs sentence-transformers ({exc}): pip install 'reflexnav[models]'"
             ) from None
         path = resolve_model(model)
+        route_library_logs()
         try:
-            self._model = SentenceTransformer(path, device=device)
+            with download_progress():
+                self._model = SentenceTransformer(path, device=device)
         except (OSError, ValueError) as exc:
             raise ModelUnavailable(
                 f"cannot load the sentence model {model!r} from {path!r} ({type(exc).__name__}: {exc}). Offline, "

@@ -4,9 +4,11 @@ The paper's Detic rule, exactly (docs/design.md, "The method"): detection
 runs once on the whole band; each box is assigned to every sector it
 overlaps, clipped to that sector; the labels of a sector are sorted by the
 box's area inside the sector, largest first, and joined with ``", "``
-("table, monitor, monitor, apple"). A sector with no detection takes the
-lowest s of the non-empty sectors (so it normalises to 0.1), and when every
-sector is empty every s_i is 1.0 (no preference).
+("table, monitor, monitor, apple"), each label as its plain name
+(:func:`plain_label`: ``monitor (computer equipment) computer monitor`` →
+``monitor``). A sector with no detection has no sentence and no evidence:
+the scorer loop normalises the other sectors among themselves and puts it at
+the floor (``common.sectors.normalize`` with an evidence mask).
 
 Pure numpy, no model. Boxes are ``(x0, y0, x1, y1)`` in band pixels. A box
 that crosses the band's seam (the column where u wraps from W−1 to 0, right
@@ -24,6 +26,21 @@ from common.messages import MAX_SENTENCE_CHARS
 from common.sectors import sector_columns
 
 SEPARATOR = ", "
+
+
+def plain_label(name: str) -> str:
+    """A class name as a sentence word: no sense in parentheses, underscores as spaces.
+
+    LVIS names tell homonyms apart with a sense (``bow_(weapon)``) and, once,
+    glue a synonym after it (``monitor_(computer_equipment) computer_monitor``);
+    the paper's sentences read "table, monitor, monitor, apple", so what
+    follows the first ``(`` is dropped. A name that is only a parenthesis is
+    kept as it is.
+    """
+    text = name.replace("_", " ")
+    head = text.split("(", 1)[0]
+    plain = " ".join(head.split())
+    return plain or " ".join(text.split())
 
 
 def sector_spans(width: int, n_split: int, overlap: float) -> np.ndarray:
@@ -78,43 +95,29 @@ def sector_sentences(
 ) -> list[str]:
     """The label sentence of every sector (``""`` for a sector with no detection).
 
-    Labels are ordered by the box's area inside the sector, largest first;
-    equal areas keep the detections' order (detectors list them by score,
-    best first). A sentence stops before the label that would make it longer
+    Labels enter as their plain names (:func:`plain_label`), ordered by the
+    box's area inside the sector, largest first; equal areas keep the
+    detections' order (detectors list them by score, best first). A sentence stops before the label that would make it longer
     than ``max_chars`` (the smallest boxes are the ones left out), so it
     always fits in a Scores message.
     """
     if len(labels) != len(np.asarray(boxes_xyxy).reshape(-1, 4)):
         raise ValueError(f"{len(labels)} labels for {len(np.asarray(boxes_xyxy).reshape(-1, 4))} boxes")
     areas = clipped_areas(boxes_xyxy, width, height, n_split, overlap)
+    plain = [plain_label(label) for label in labels]
     sentences = []
     for i in range(n_split):
         inside = np.flatnonzero(areas[:, i] > 0.0)
         order = inside[np.argsort(-areas[inside, i], kind="stable")]
         sentence = ""
         for j in order:
-            candidate = labels[j] if not sentence else sentence + SEPARATOR + labels[j]
+            word = plain[j]
+            candidate = word if not sentence else sentence + SEPARATOR + word
             if len(candidate) > max_chars:
                 break
             sentence = candidate
         sentences.append(sentence)
     return sentences
-
-
-def fill_empty_sectors(similarity: np.ndarray, empty: np.ndarray) -> np.ndarray:
-    """s_i for sectors with no detection: the lowest non-empty s; all 1.0 if all are empty.
-
-    ``similarity`` holds the cosine of every non-empty sector (values at
-    empty sectors are ignored); ``empty`` is a boolean mask of the same shape.
-    """
-    s = np.asarray(similarity, dtype=np.float64).copy()
-    empty = np.asarray(empty, dtype=bool)
-    if s.shape != empty.shape or s.ndim != 1:
-        raise ValueError(f"similarity {s.shape} and empty mask {empty.shape} must be the same 1-D shape")
-    if empty.all():
-        return np.ones_like(s)
-    s[empty] = s[~empty].min()
-    return s
 
 
 def cosine_similarities(sentence_embeddings: np.ndarray, query_embedding: np.ndarray) -> np.ndarray:

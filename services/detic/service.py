@@ -4,18 +4,19 @@ Reads:     ``frames/equirect`` (Frame, newest only), ``cmd/instruction`` (Instru
 Publishes: ``scores/detic`` (Scores, with each sector's sentence), ``detections/detic``
            (Detections on the whole band, for the viewer).
 Settings:  ``n_split``, ``overlap``, ``max_rate_hz`` (paper: 8, 0.25, 5); ``detector``
-           (``owlvit`` | ``detic``), ``detector_model``, ``detic_config``, ``detic_weights``,
-           ``detic_root``, ``vocabulary``, ``text_prompt``, ``score_threshold``,
-           ``nms_iou_threshold``, ``max_detections``, ``tile_overlap``, ``tile_count``,
-           ``sbert_model``, ``sentence_cache_size``, ``device``, ``torch_threads``;
+           (``owlvit`` | ``detic``) with each backend's own settings beside it
+           (``--owlvit-*``: services/detic/detectors/configuration_owlvit.py,
+           ``--detic-*``: configuration_detic.py); ``vocabulary``, ``sbert_model``,
+           ``sentence_cache_size``, ``device``, ``threads``, ``precision``;
            ``python -m services.detic --help`` gives each with its default and
            ``REFLEXNAV_DETIC_<NAME>`` as its environment variable (docs/detic.md has the table).
 
 The method (paper; docs/design.md): detect once on the whole band; give each
 box to every sector it overlaps, clipped to the sector; per sector, join the
-labels by clipped area, largest first, with ", "; s_i = cos(SBERT(sentence_i),
-SBERT(instruction)); a sector with no detection gets the lowest non-empty s,
-all 1.0 when every sector is empty. The pure parts live in
+plain label names (the LVIS name without its sense in parentheses) by clipped
+area, largest first, with ", "; s_i = cos(SBERT(sentence_i), SBERT(instruction));
+the sectors with detections are normalised among themselves and a sector with
+none sits at the floor a_i = 0.1 (all 1.0 when every sector is empty). The pure parts live in
 :mod:`services.detic.sentences` and :mod:`services.detic.tiling`; the
 detectors are a registry (:data:`services.detic.detectors.DETECTORS`).
 
@@ -32,21 +33,20 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from common.bus import Bus
 from common.keys import DETECTIONS_DETIC, SCORES_DETIC
-from common.log import RateLimitedLog
-from common.messages import MAX_DETECTIONS, MAX_SECTORS
-from common.scorer import SectorResult, run_scorer
-from common.settings import Settings as _Base
-from common.settings import SettingsError, setting
-from services.detic.backend import DEVICE_PATTERN, BandDetections, Detector, ModelUnavailable, resolve_device
+from common.messages import MAX_SECTORS
+from common.runtime import RuntimeSettings, apply_threads, resolve_device
+from common.scorer import EXIT_NO_MODEL, SectorResult, run_scorer
+from common.settings import SettingsError, backend, backend_config, setting
+from services.detic.backend import BandDetections, Detector, DetectorContext, ModelUnavailable, looks_local
 from services.detic.detectors import DETECTORS
 from services.detic.sbert import DEFAULT_CACHE_SIZE, DEFAULT_MODEL, SentenceEncoder
-from services.detic.sentences import cosine_similarities, fill_empty_sectors, sector_sentences
+from services.detic.sentences import cosine_similarities, sector_sentences
 from services.detic.vocabulary import VocabularyError, load_vocabulary
 
 log = logging.getLogger("detic")
@@ -55,68 +55,31 @@ log = logging.getLogger("detic")
 MIN_BAND_HEIGHT_PX = 16
 MIN_BAND_WIDTH_PX = 16
 MAX_MODEL_NAME_CHARS = 256  # Scores.model
-#: Exit status when a model or the vocabulary cannot be loaded (as the CLIP scorer's).
-EXIT_NO_MODEL = 2
 
 
 @dataclass(frozen=True)
-class Settings(_Base):
+class Settings(RuntimeSettings):
     n_split: int = setting(8, "number of sectors N (paper: 8)", min=1, max=MAX_SECTORS)
     overlap: float = setting(0.25, "each sector widened by this fraction of W/N on each side (paper: 0.25)", min=0.0)
     max_rate_hz: float = setting(5.0, "scoring rate cap (paper preset: 5)", min=0.1, max=1000.0)
-    detector: str = setting("owlvit", "detector backend", choices=tuple(DETECTORS))
-    detector_model: str = setting(
-        "google/owlvit-base-patch32", "owlvit: OWL-ViT/OWLv2 hub name (from the local cache offline) or local folder"
-    )
-    detic_config: str = setting("", "detic: Detic config file (.yaml)")
-    detic_weights: str = setting("", "detic: Detic weights file (.pth)")
-    detic_root: str = setting("", "detic: a Detic checkout, put on sys.path ('' = already importable)")
+    detector: str = backend(DETECTORS, "owlvit", "detector backend")
+    detector_config: Any = backend_config("detector")
     vocabulary: str = setting("", "class names file, one per line ('' = LVIS v1, the 1203 shipped names)")
-    text_prompt: str = setting(
-        "", "prompt around each class name, with {} ('' = the detector's own: 'a photo of a {}' / 'a {}')"
-    )
-    score_threshold: float = setting(
-        0.1, "keep a box whose class score is above this (Detic's demo uses 0.5)", min=0.0, max=1.0
-    )
-    nms_iou_threshold: float = setting(
-        0.5, "owlvit: drop a box overlapping a better one of its class by more IoU (1 = no NMS)", min=0.0, max=1.0
-    )
-    max_detections: int = setting(100, "at most this many boxes per band, best first", min=1, max=MAX_DETECTIONS)
-    tile_overlap: float = setting(
-        0.25, "owlvit: least fraction of a square window shared with each neighbour", min=0.0, max=0.9
-    )
-    tile_count: int = setting(
-        0, "owlvit: square windows per band (0 = the fewest that give tile_overlap)", min=0, max=64
-    )
     sbert_model: str = setting(DEFAULT_MODEL, "Sentence-BERT model: name, hub name or local folder")
     sentence_cache_size: int = setting(
         DEFAULT_CACHE_SIZE, "Sentence-BERT embeddings kept, by text (0 = embed every sentence anew)", min=0, max=10**6
     )
-    device: str = setting("auto", "torch device: auto, cpu, cuda, cuda:N or mps")
-    torch_threads: int = setting(0, "CPU threads torch may use (0 = torch's default)", min=0, max=1024)
 
     def check(self) -> None:
+        super().check()
         limit = 0.5 * (self.n_split - 1) + 0.5  # what common.sectors.sector_columns accepts
         if self.overlap > limit:
             raise SettingsError(f"overlap: {self.overlap} is above {limit} for n_split={self.n_split}")
-        if not DEVICE_PATTERN.match(self.device):
-            raise SettingsError(f"device: {self.device!r} is not one of auto, cpu, mps, cuda, cuda:N")
-        if self.text_prompt and self.text_prompt.count("{}") != 1:
-            raise SettingsError(f"text_prompt: {self.text_prompt!r} must hold exactly one {{}} for the class name")
         # Local files are checked here, at start and before the bus connects; hub names only when loading.
-        for name in ("vocabulary", "detic_config", "detic_weights"):
-            value = getattr(self, name)
-            if value and not Path(value).expanduser().is_file():
-                raise SettingsError(f"{name}: no such file: {value}")
-        for name in ("detector_model", "sbert_model", "detic_root"):
-            value = getattr(self, name)
-            if _looks_local(value) and not Path(value).expanduser().exists():
-                raise SettingsError(f"{name}: no such folder: {value}")
-
-
-def _looks_local(value: str) -> bool:
-    """A path rather than a hub name ('org/model' is a hub name)."""
-    return value.startswith(("/", "./", "../", "~")) or (value != "" and len(Path(value).parts) > 2)
+        if self.vocabulary and not Path(self.vocabulary).expanduser().is_file():
+            raise SettingsError(f"vocabulary: no such file: {self.vocabulary}")
+        if looks_local(self.sbert_model) and not Path(self.sbert_model).expanduser().exists():
+            raise SettingsError(f"sbert_model: no such folder: {self.sbert_model}")
 
 
 def band_problem(band: np.ndarray, n_split: int) -> str | None:
@@ -149,9 +112,9 @@ def sector_results(
     sims = iter(cosine_similarities(encoder.encode(flat), query).tolist()) if flat else iter(())
     results = []
     for d, sentences in zip(detections, per_band):
-        empty = np.array([not s for s in sentences])
-        s = np.array([0.0 if not text else next(sims) for text in sentences])
-        results.append(SectorResult(fill_empty_sectors(s, empty), tuple(sentences), d.as_message_fields()))
+        evidence = np.array([bool(text) for text in sentences])
+        s = np.array([next(sims) if text else 0.0 for text in sentences])
+        results.append(SectorResult(s, tuple(sentences), d.as_message_fields(), evidence=evidence))
     return results
 
 
@@ -165,7 +128,6 @@ class DeticScorer:
         self.overlap = overlap
         self.name = f"{detector.name}+{encoder.name}"[:MAX_MODEL_NAME_CHARS]
         self._query: np.ndarray | None = None
-        self._warn = RateLimitedLog(log)
 
     def prepare(self, text: str) -> None:
         """Embed the instruction; one that is too long for the sentence model is truncated, with a warning."""
@@ -177,56 +139,43 @@ class DeticScorer:
         self._query = self.encoder.encode([text])[0]
 
     def score(self, bands: Sequence[np.ndarray]) -> list[SectorResult]:
-        """s_i of every band; a band that cannot be scored gets NaN, which the loop never publishes."""
+        """s_i of every band; a band that cannot be scored is declined (skipped, with its reason)."""
         if self._query is None:
             raise RuntimeError("score() before prepare(): no instruction embedding")
-        declined = SectorResult(np.full(self.n_split, np.nan))
-        results: list[SectorResult] = [declined] * len(bands)
+        results: list[SectorResult | None] = [None] * len(bands)
         usable = []
         for i, band in enumerate(bands):
             problem = band_problem(band, self.n_split)
             if problem is None:
                 usable.append(i)
             else:
-                self._warn.warning("band", "frame not scored", reason=problem)
-        if not usable:
-            return results
-        try:
+                results[i] = SectorResult.skip(problem)
+        if usable:
             detections = self.detector.detect([bands[i] for i in usable])
             sizes = [(bands[i].shape[1], bands[i].shape[0]) for i in usable]
-            scored = sector_results(
-                detections, sizes, self.encoder, self._query, n_split=self.n_split, overlap=self.overlap
-            )
-        except Exception as exc:  # one bad frame (or a transient device error) must not end the service
-            self._warn.warning("model", "scoring failed, frame not scored", error=f"{type(exc).__name__}: {exc}")
-            log.debug("scoring failed", exc_info=True)
-            return results
-        for i, result in zip(usable, scored):
-            results[i] = result
-        return results
+            scored = sector_results(detections, sizes, self.encoder, self._query, n_split=self.n_split, overlap=self.overlap)
+            for i, result in zip(usable, scored):
+                results[i] = result
+        return results  # type: ignore[return-value]
 
 
-def build_scorer(settings: Settings) -> DeticScorer:
+def build_scorer(settings: Settings, bus: Any = None) -> DeticScorer:
     """Load the vocabulary, the detector and Sentence-BERT (blocking, seconds to minutes).
 
     Raises ModelUnavailable or VocabularyError with a message that says how to fix it.
     """
-    if settings.torch_threads:
-        import torch
-
-        torch.set_num_threads(settings.torch_threads)
+    apply_threads(settings.threads)
     vocabulary = load_vocabulary(settings.vocabulary)
-    detector = DETECTORS[settings.detector].from_settings(settings, vocabulary)
-    encoder = SentenceEncoder(
-        settings.sbert_model, device=resolve_device(settings.device), cache_size=settings.sentence_cache_size
-    )
+    device = resolve_device(settings.device)
+    context = DetectorContext(vocabulary=vocabulary, device=device, precision=settings.precision, bus=bus)
+    detector = DETECTORS.build(settings.detector, settings.detector_config, context)
+    encoder = SentenceEncoder(settings.sbert_model, device=device, cache_size=settings.sentence_cache_size)
     return DeticScorer(detector, encoder, n_split=settings.n_split, overlap=settings.overlap)
 
 
 async def main(settings: Settings, bus: Bus) -> None:
     fields = {
         "detector": settings.detector,
-        "model": settings.detector_model if settings.detector == "owlvit" else settings.detic_weights,
         "vocabulary": settings.vocabulary or "LVIS v1",
         "sbert": settings.sbert_model,
         "device": settings.device,
@@ -234,7 +183,7 @@ async def main(settings: Settings, bus: Bus) -> None:
     log.info("loading models", extra={"fields": fields})
     t0 = time.perf_counter()
     try:
-        scorer = await asyncio.to_thread(build_scorer, settings)
+        scorer = await asyncio.to_thread(build_scorer, settings, bus)
     except (ModelUnavailable, VocabularyError) as exc:
         log.error(f"cannot start: {exc}")
         raise SystemExit(EXIT_NO_MODEL) from None  # the message says it all: no traceback

@@ -9,7 +9,9 @@ tests drive it with a fake clock. The rules, in order:
    the frame's stamp and the local receive time) and for the current
    instruction id; mode ``all`` with one modality fresh falls back to it
    (``mode`` says ``all:clip`` / ``all:detic``); none fresh → zero, ``stale``;
-4. heading and command by the paper's rules (services.fusion.logic);
+4. heading and command by the paper's rules (services.fusion.logic); no
+   sector above the others (every e_i equal) → zero, ``track``, with a note
+   saying there is no preferred direction;
 5. a corridor not clear (or, with ``require_scan``, no fresh scan) → linear
    part zeroed, ``blocked``; rotation stays.
 """
@@ -30,7 +32,7 @@ class ControlParams:
     """The controller's knobs (the service's Settings carries them)."""
 
     fusion_mode: str = "all"
-    base: str = "diff"
+    drive: str = "diff"
     n_extract: int = 2
     turn_threshold_rad: float = 0.6
     k_turn: float = 0.5
@@ -125,10 +127,12 @@ class ReflexController:
         ref = fresh[used[0]]
         frame_seq = max(fresh[m].frame_seq for m in used)
         heading = top_heading(e, np.asarray(ref.sector_yaw_rad), self.p.n_extract)
+        if not heading.sectors:
+            return stop("track", label, note="no preferred direction: every sector scores the same", frame_seq=frame_seq)
         if not heading.defined:
             return stop("track", label, note="best directions cancel out: holding still", frame_seq=frame_seq)
         theta = heading.theta_rad
-        if self.p.base == "omni":
+        if self.p.drive == "omni":
             vx, vy = omni_drive(theta, self.p.linear_speed_mps)
             wz, travel = 0.0, theta
         else:

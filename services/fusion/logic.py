@@ -3,8 +3,11 @@
 Exactly the method of the paper (docs/design.md, "The method"):
 
 * e_i = a_clip_i · a_detic_i (mode ``all``), a_clip_i (``clip``), a_detic_i (``detic``);
-* the ``n_extract`` largest e_i, ties to the lower index, weights
-  w_j = n_extract + 1 − j; b = Σ w_j b_ij / Σ w_j; θ = atan2(b_y, b_x) ∈ (−π, π];
+* the ``n_extract`` largest e_i, ties to the lower index, leaving out the
+  sectors at the minimum of e (no evidence: extracting one pulls the heading
+  toward an arbitrary direction); weights w_j = n_extract + 1 − j over those
+  taken; b = Σ w_j b_ij / Σ w_j; θ = atan2(b_y, b_x) ∈ (−π, π]; every e_i
+  equal → no preferred direction;
 * differential drive: v = speed if |θ| < turn_threshold else 0, ω = k_turn·θ;
   omnidirectional: (v_x, v_y) = speed·(cos θ, sin θ), ω = 0;
 * obstacles: if the corridor the robot would sweep in its direction of travel
@@ -23,7 +26,9 @@ from common.messages import Scan
 from common.sectors import wrap_angle
 
 FUSION_MODES = ("all", "clip", "detic")
-BASES = ("diff", "omni")
+DRIVES = ("diff", "omni")
+#: e_i within this of the minimum count as the minimum (no evidence).
+MIN_TIE = 1e-9
 
 
 def fuse(a_clip: np.ndarray | None, a_detic: np.ndarray | None, mode: str) -> np.ndarray:
@@ -48,7 +53,10 @@ def fuse(a_clip: np.ndarray | None, a_detic: np.ndarray | None, mode: str) -> np
 
 @dataclass(frozen=True)
 class Heading:
-    """The fused direction: θ, the weighted vector b, and the sectors it came from."""
+    """The fused direction: θ, the weighted vector b, and the sectors it came from.
+
+    ``sectors`` is empty when every e_i ties: there is no preferred direction.
+    """
 
     theta_rad: float
     b: tuple[float, float]
@@ -56,21 +64,35 @@ class Heading:
 
     @property
     def defined(self) -> bool:
-        """False when the weighted vectors cancel out (no direction to prefer)."""
-        return math.hypot(*self.b) > 1e-9
+        """False when no sector stands out, or the weighted vectors cancel out."""
+        return bool(self.sectors) and math.hypot(*self.b) > 1e-9
+
+
+def extract(e: np.ndarray, n_extract: int) -> np.ndarray:
+    """Indices of the ``n_extract`` largest e_i, ties to the lower index, none at the minimum of e.
+
+    Sectors at the minimum (within :data:`MIN_TIE`) carry no evidence and are
+    never taken, so fewer than ``n_extract`` may come back; when every e_i
+    ties, none does.
+    """
+    e = np.asarray(e, dtype=np.float64)
+    above = np.flatnonzero(e > e.min() + MIN_TIE)
+    order = above[np.argsort(-e[above], kind="stable")]  # stable: equal e keep index order
+    return order[: max(1, n_extract)]
 
 
 def top_heading(e: np.ndarray, sector_yaw_rad: np.ndarray, n_extract: int) -> Heading:
-    """Weighted mean direction of the ``n_extract`` best sectors (ties to the lower index)."""
+    """Weighted mean direction of the best sectors (see :func:`extract`)."""
     e = np.asarray(e, dtype=np.float64)
     yaw = np.asarray(sector_yaw_rad, dtype=np.float64)
     if e.ndim != 1 or e.shape != yaw.shape or e.size == 0:
         raise ValueError(f"e {e.shape} and sector yaws {yaw.shape} must be the same non-empty 1-D shape")
     if not np.isfinite(e).all():
         raise ValueError("non-finite e_i")
-    k = min(max(1, n_extract), e.size)
-    order = np.argsort(-e, kind="stable")[:k]  # stable: equal e keep index order
-    weights = (n_extract + 1 - np.arange(1, k + 1)).astype(np.float64)
+    order = extract(e, n_extract)
+    if order.size == 0:
+        return Heading(0.0, (0.0, 0.0), ())
+    weights = (max(1, n_extract) + 1 - np.arange(1, order.size + 1)).astype(np.float64)
     vectors = np.stack([np.cos(yaw[order]), np.sin(yaw[order])], axis=1)
     b = (weights[:, None] * vectors).sum(axis=0) / weights.sum()
     theta = float(wrap_angle(math.atan2(b[1], b[0])))

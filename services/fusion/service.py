@@ -27,7 +27,7 @@ from common.messages import Scan, Scores, Velocity
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
 from services.fusion.controller import ControlParams, ReflexController
-from services.fusion.logic import BASES, FUSION_MODES
+from services.fusion.logic import DRIVES, FUSION_MODES
 
 log = logging.getLogger("fusion")
 
@@ -47,7 +47,7 @@ class Settings(_Base):
     preset: str = setting("", "named set of defaults: 'paper' for the paper's values", choices=("", "paper"))
     rate_hz: float = setting(10.0, "control loop rate (paper: 10)", min=0.1, max=1000.0)
     fusion_mode: str = setting("all", "modalities: all (CLIP x Detic), clip, detic; an instruction may override it", choices=FUSION_MODES)
-    base: str = setting("diff", "diff: differential drive, omni: omnidirectional", choices=BASES)
+    drive: str = setting("diff", "diff: differential drive, omni: omnidirectional", choices=DRIVES)
     n_extract: int = setting(2, "how many best sectors make the heading (paper: 2)", min=1, max=256)
     turn_threshold_rad: float = setting(0.6, "drive forward only when |heading| is below this (paper: 0.6)", min=0.0, max=3.1416)
     k_turn: float = setting(0.5, "angular gain: omega = k_turn * heading (paper: 0.5)", min=0.0, max=10.0)
@@ -80,6 +80,11 @@ async def main(settings: Settings, bus: Bus) -> None:
     scan = bus.subscribe_latest(keys.sensors_scan, Scan.decode)
     pub = bus.publisher(keys.cmd_velocity, Traffic.CONTROL)
     controller = ReflexController(settings.control())
+    log.info(
+        "driving at most linear_speed_mps; the base bridge clamps to its own --max-linear-mps (default 0.5 m/s)",
+        extra={"fields": {"linear_speed_mps": settings.linear_speed_mps, "drive": settings.drive,
+                          "rate_hz": settings.rate_hz, "preset": settings.preset or "-"}},
+    )
     last_note = last_reason = None
     try:
         async for _ in ticks(settings.rate_hz, bus.clock):

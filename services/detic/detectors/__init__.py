@@ -1,18 +1,23 @@
-"""Detector backends by name (``--detector``): a dict from name to class.
+"""Detector backends by name (``--detector``): the :data:`DETECTORS` registry.
 
-Each class is built with ``from_settings(settings, vocabulary)`` and imports
-its heavy stack (torch, transformers, detectron2) only then, so this
+Each entry pairs a light configuration class (``configuration_<name>.py``)
+with a factory ``factory(config, context) -> Detector`` that imports its
+heavy stack (torch, transformers, detectron2) only when called, so this
 registry is cheap to import and ``--help`` works without any of them.
 """
 
 from __future__ import annotations
 
-from services.detic.detectors.detic import DeticDetector
-from services.detic.detectors.owlvit import OwlVitDetector
+from common.registry import Registry
+from services.detic.detectors.configuration_detic import DeticConfig
+from services.detic.detectors.configuration_owlvit import OwlVitConfig
 
-DETECTORS: dict[str, type] = {
-    "owlvit": OwlVitDetector,  # transformers OWL-ViT / OWLv2, tiled band (default)
-    "detic": DeticDetector,  # detectron2 + Detic, the paper's detector (optional extra)
-}
+DETECTORS = Registry("detector")
+DETECTORS.add(
+    "owlvit", OwlVitConfig, "services.detic.detectors.owlvit:build", "transformers OWL-ViT / OWLv2 on a tiled band (default)"
+)
+DETECTORS.add(
+    "detic", DeticConfig, "services.detic.detectors.detic:build", "detectron2 + Detic, the paper's detector (built from source)"
+)
 
-__all__ = ["DETECTORS", "DeticDetector", "OwlVitDetector"]
+__all__ = ["DETECTORS", "DeticConfig", "OwlVitConfig"]

@@ -24,11 +24,13 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
-from services.detic.backend import BandDetections, ModelUnavailable, resolve_device, select_detections
+from common.runtime import resolve_device, resolve_precision
+from services.detic.backend import BandDetections, ModelUnavailable, select_detections
 from services.detic.vocabulary import Vocabulary
 
 if TYPE_CHECKING:
-    from services.detic.service import Settings
+    from services.detic.backend import DetectorContext
+    from services.detic.detectors.configuration_detic import DeticConfig
 
 log = logging.getLogger("detic.detectron2")
 
@@ -228,19 +230,6 @@ class DeticDetector:
             classifier = zero_shot_classifier(vocabulary.names, text_encoder, prompt or DEFAULT_PROMPT)
         mods["detic_utils"].reset_cls_test(self._predictor.model, torch.from_numpy(classifier), len(vocabulary))
 
-    @classmethod
-    def from_settings(cls, settings: Settings, vocabulary: Vocabulary) -> DeticDetector:
-        return cls(
-            settings.detic_config,
-            settings.detic_weights,
-            vocabulary,
-            detic_root=settings.detic_root,
-            device=settings.device,
-            score_threshold=settings.score_threshold,
-            max_detections=settings.max_detections,
-            prompt=settings.text_prompt,
-        )
-
     def detect(self, bands: Sequence[np.ndarray]) -> list[BandDetections]:
         out = []
         for band in bands:
@@ -257,3 +246,20 @@ class DeticDetector:
                 )
             )
         return out
+
+
+def build(config: DeticConfig, context: DetectorContext) -> DeticDetector:
+    """The ``detic`` entry of :data:`services.detic.detectors.DETECTORS` (fp32: detectron2's ops are)."""
+    if context.precision not in ("auto", "fp32"):
+        raise ModelUnavailable(f"the detic detector runs in fp32 only, not {context.precision}: use --precision fp32 or auto")
+    resolve_precision(context.precision, context.device)  # validates the pair like every backend
+    return DeticDetector(
+        config.config,
+        config.weights,
+        context.vocabulary,
+        detic_root=config.root,
+        device=context.device,
+        score_threshold=config.score_threshold,
+        max_detections=config.max_detections,
+        prompt=config.prompt,
+    )

@@ -24,10 +24,10 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from common.libraries import download_progress, route_library_logs
 from services.detic.backend import (
     BandDetections,
     ModelUnavailable,
-    resolve_device,
     select_detections,
     short_model_name,
 )
@@ -35,7 +35,8 @@ from services.detic.tiling import crop_tiles, nms, tile_layout, tiles_to_band
 from services.detic.vocabulary import Vocabulary
 
 if TYPE_CHECKING:
-    from services.detic.service import Settings
+    from services.detic.backend import DetectorContext
+    from services.detic.detectors.configuration_owlvit import OwlVitConfig
 
 log = logging.getLogger("detic.owlvit")
 
@@ -48,7 +49,7 @@ def _offline_hint(model: str, exc: BaseException) -> str:
         f"cannot load OWL-ViT model {model!r} ({type(exc).__name__}: {exc}). Without a network, provide it "
         f"offline: on a machine with internet run `hf download {model} --local-dir DIR` (or "
         f"`OwlViTForObjectDetection.from_pretrained(...).save_pretrained(DIR)` plus the processor), copy DIR "
-        f"here and pass `--detector-model DIR`; or copy a Hugging Face cache that holds it and set HF_HOME."
+        f"here and pass `--owlvit-model DIR`; or copy a Hugging Face cache that holds it and set HF_HOME."
     )
 
 
@@ -71,6 +72,7 @@ class OwlVitDetector:
         prompt: str = "",
         tile_batch_size: int = 16,
         text_batch_size: int = 256,
+        dtype: Any = None,
     ) -> None:
         """Wrap a loaded model and processor; computes the vocabulary's text embeddings now."""
         import torch
@@ -84,7 +86,8 @@ class OwlVitDetector:
         self.vocabulary = vocabulary
         self._torch = torch
         self._device = device
-        self._model = model.to(device).eval()
+        self._dtype = dtype if dtype is not None else torch.float32
+        self._model = model.to(device=device, dtype=self._dtype).eval()
         self._processor = processor
         self._output_cls = OwlViTObjectDetectionOutput if model_type == "owlvit" else Owlv2ObjectDetectionOutput
         self._base = model.owlvit if model_type == "owlvit" else model.owlv2
@@ -99,7 +102,7 @@ class OwlVitDetector:
 
     # -- construction ------------------------------------------------------------------
     @classmethod
-    def load(cls, model: str, vocabulary: Vocabulary, *, device: str = "auto", **options: Any) -> OwlVitDetector:
+    def load(cls, model: str, vocabulary: Vocabulary, *, device: str = "cpu", **options: Any) -> OwlVitDetector:
         """Load ``model`` (hub name or folder) and its processor; ModelUnavailable with a hint if that fails."""
         try:
             from transformers import AutoConfig, AutoProcessor, Owlv2ForObjectDetection, OwlViTForObjectDetection
@@ -109,35 +112,23 @@ class OwlVitDetector:
                 "pip install 'reflexnav[models]'"
             ) from None
         classes = {"owlvit": OwlViTForObjectDetection, "owlv2": Owlv2ForObjectDetection}
-        try:
-            config = AutoConfig.from_pretrained(model)
-        except (OSError, ValueError) as exc:
-            raise ModelUnavailable(_offline_hint(model, exc)) from None
-        if config.model_type not in classes:
-            raise ModelUnavailable(
-                f"{model!r} is a {config.model_type!r} model; the owlvit detector runs {' or '.join(MODEL_TYPES)}"
-            )
-        try:
-            processor = AutoProcessor.from_pretrained(model)
-            net = classes[config.model_type].from_pretrained(model)
-        except (OSError, ValueError) as exc:
-            raise ModelUnavailable(_offline_hint(model, exc)) from None
+        route_library_logs()
+        with download_progress():
+            try:
+                config = AutoConfig.from_pretrained(model)
+            except (OSError, ValueError) as exc:
+                raise ModelUnavailable(_offline_hint(model, exc)) from None
+            if config.model_type not in classes:
+                raise ModelUnavailable(
+                    f"{model!r} is a {config.model_type!r} model; the owlvit detector runs {' or '.join(MODEL_TYPES)}"
+                )
+            try:
+                processor = AutoProcessor.from_pretrained(model)
+                net = classes[config.model_type].from_pretrained(model)
+            except (OSError, ValueError) as exc:
+                raise ModelUnavailable(_offline_hint(model, exc)) from None
         name = f"owlvit:{short_model_name(model)}"
-        return cls(net, processor, vocabulary, name=name, device=resolve_device(device), **options)
-
-    @classmethod
-    def from_settings(cls, settings: Settings, vocabulary: Vocabulary) -> OwlVitDetector:
-        return cls.load(
-            settings.detector_model,
-            vocabulary,
-            device=settings.device,
-            score_threshold=settings.score_threshold,
-            nms_iou_threshold=settings.nms_iou_threshold,
-            max_detections=settings.max_detections,
-            tile_overlap=settings.tile_overlap,
-            tile_count=settings.tile_count,
-            prompt=settings.text_prompt,
-        )
+        return cls(net, processor, vocabulary, name=name, device=device, **options)
 
     def _encode_vocabulary(self, prompt: str, batch_size: int) -> Any:
         """Text embeddings of every class (C×D on the model's device), computed once."""
@@ -193,7 +184,7 @@ class OwlVitDetector:
         """Square RGB windows to the model's pixel tensor, on its device, by the model's own image processor."""
         return self._processor.image_processor(
             images=tiles, return_tensors="pt", input_data_format="channels_last", device=self._device
-        )["pixel_values"].to(self._device)
+        )["pixel_values"].to(self._device, self._dtype)
 
     def forward(self, pixels: Any) -> Any:
         """The image tower and both heads against the vocabulary's queries: the model's detection output."""
@@ -221,3 +212,25 @@ class OwlVitDetector:
                     keep = select_detections(labels, scores, self._thresholds)
                     results.append((r["boxes"].float().cpu().numpy()[keep], scores[keep], labels[keep]))
         return results
+
+
+def build(config: OwlVitConfig, context: DetectorContext) -> OwlVitDetector:
+    """The ``owlvit`` entry of :data:`services.detic.detectors.DETECTORS`."""
+    from common.runtime import resolve_precision, torch_dtype
+
+    try:
+        precision = resolve_precision(context.precision, context.device)
+    except ValueError as exc:
+        raise ModelUnavailable(str(exc)) from None
+    return OwlVitDetector.load(
+        config.model,
+        context.vocabulary,
+        device=context.device,
+        dtype=torch_dtype(precision),
+        score_threshold=config.score_threshold,
+        nms_iou_threshold=config.nms_iou_threshold,
+        max_detections=config.max_detections,
+        tile_overlap=config.tile_overlap,
+        tile_count=config.tile_count,
+        prompt=config.prompt,
+    )

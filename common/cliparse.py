@@ -1,0 +1,57 @@
+"""The command-line parser every reflexnav command uses.
+
+A user's mistake (a flag, an environment value, a file) is one line on
+stderr that names it and what is accepted, and exit status 2: never a
+traceback, never a page of usage. ``--version`` works on every command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Callable, NoReturn, Sequence
+
+#: Exit status of a usage error (argparse's, and every reflexnav command's).
+EXIT_USAGE = 2
+
+
+def version() -> str:
+    try:
+        return metadata.version("reflexnav")
+    except metadata.PackageNotFoundError:  # running from a checkout that was never installed
+        return "0+unknown"
+
+
+def usage_error(prog: str, message: str) -> NoReturn:
+    """Print ``prog: message`` as one line and exit with status 2."""
+    line = " ".join(message.split())
+    print(f"{prog}: {line}", file=sys.stderr)
+    raise SystemExit(EXIT_USAGE)
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` with one-line errors and ``--version``."""
+
+    def __init__(self, *args, add_version: bool = True, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+        if add_version:
+            self.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+
+    def error(self, message: str) -> NoReturn:
+        usage_error(self.prog, f"{message} (see --help)")
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand a service adds to ``reflexnav`` (entry-point group ``reflexnav.commands``).
+
+    ``reflexnav <name> ARGS`` runs ``main(ARGS, "reflexnav <name>")``, which
+    parses its own arguments (with :class:`Parser`) and returns the exit status.
+    """
+
+    name: str
+    help: str
+    main: Callable[[Sequence[str], str], int]

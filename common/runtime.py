@@ -1,0 +1,77 @@
+"""Where a model runs: one spelling of ``--device``, ``--threads`` and ``--precision`` for every scorer.
+
+:class:`RuntimeSettings` is the base both scorers' settings extend, so the
+three flags are validated and documented once:
+
+* ``device``: ``auto`` (CUDA when torch sees a GPU, else the CPU), ``cpu``,
+  ``cuda``, ``cuda:N`` or ``mps``;
+* ``threads``: CPU threads torch may use (0 = torch's default);
+* ``precision``: ``auto`` (fp16 on CUDA, fp32 elsewhere), ``fp32``, ``fp16``
+  (CUDA only), ``bf16``. A backend that cannot run the asked precision
+  says so when it loads.
+
+torch is imported by the resolving functions only, so settings and
+``--help`` stay light.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any
+
+from common.settings import Settings, SettingsError, setting
+
+DEVICE_PATTERN = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
+PRECISIONS = ("auto", "fp32", "fp16", "bf16")
+
+
+@dataclass(frozen=True)
+class RuntimeSettings(Settings):
+    device: str = setting("auto", "torch device: auto (CUDA if present), cpu, cuda, cuda:N or mps")
+    threads: int = setting(0, "CPU threads torch may use (0 = torch's default)", min=0, max=1024)
+    precision: str = setting("auto", "model precision: auto = fp16 on CUDA, fp32 elsewhere", choices=PRECISIONS)
+
+    def check(self) -> None:
+        if not DEVICE_PATTERN.match(self.device):
+            raise SettingsError(f"device: {self.device!r} is not one of auto, cpu, mps, cuda, cuda:N")
+        if self.precision == "fp16" and self.device in ("cpu", "mps"):
+            raise SettingsError(f"precision: fp16 needs a CUDA device, not {self.device} (use fp32 or bf16)")
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` → ``cuda`` when torch sees a GPU, else ``cpu``; anything else as given (validated)."""
+    if not DEVICE_PATTERN.match(device):
+        raise ValueError(f"device {device!r}: expected auto, cpu, mps, cuda or cuda:N")
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def resolve_precision(precision: str, device: str) -> str:
+    """``auto`` → ``fp16`` on a CUDA device, ``fp32`` elsewhere; ValueError for fp16 off CUDA."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    cuda = device.startswith("cuda")
+    if precision == "auto":
+        return "fp16" if cuda else "fp32"
+    if precision == "fp16" and not cuda:
+        raise ValueError(f"precision fp16 needs a CUDA device, not {device} (use fp32 or bf16)")
+    return precision
+
+
+def torch_dtype(precision: str) -> Any:
+    """The torch dtype of a resolved precision."""
+    import torch
+
+    return {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}[precision]
+
+
+def apply_threads(threads: int) -> None:
+    """Set torch's CPU thread count (0 leaves torch's default)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
