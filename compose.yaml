@@ -11,7 +11,7 @@
 # `python -m services.<name> --help`. Model weights are cached in the
 # `hf-cache` volume: the first start downloads them (ViT-B-32 openai,
 # OWL-ViT base-patch32); set HF_HUB_OFFLINE=1 once they are there, or mount
-# local checkpoints and point --clip-pretrained / --detector-model at them.
+# local checkpoints and point --clip-pretrained / --owlvit-model at them.
 x-robot: &robot
   build: { context: ., target: robot }
   image: reflexnav:robot

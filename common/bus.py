@@ -169,10 +169,13 @@ class LatestSubscription(_Subscription[T]):
         self._newer = newer
         self._slots: dict[str, Received[T]] = {}
         self._unseen: dict[str, None] = {}  # insertion-ordered set
+        #: Valid messages not taken because ``newer`` said the held one wins (an older instruction, say).
+        self.ignored = 0
 
     def _store(self, item: Received[T]) -> bool:
         old = self._slots.get(item.key)
         if old is not None and self._newer is not None and not self._newer(old.msg, item.msg):
+            self.ignored += 1
             return False
         self._slots[item.key] = item
         self._unseen.pop(item.key, None)

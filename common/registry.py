@@ -22,10 +22,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Iterator
-
-if TYPE_CHECKING:
-    from common.settings import Settings
+from typing import Any, Callable, Iterator
 
 
 @dataclass(frozen=True)
@@ -33,8 +30,8 @@ class Backend:
     """One registered backend."""
 
     name: str
-    #: The backend's own settings (a frozen Settings dataclass).
-    config: type[Settings]
+    #: The backend's own settings (a frozen common.settings.Settings dataclass).
+    config: type
     #: ``"package.module:callable"`` building the backend from its config (and service context).
     factory: str
     #: One line for ``--help``.
@@ -59,7 +56,7 @@ class Registry:
         self.what = what
         self._entries: dict[str, Backend] = {}
 
-    def add(self, name: str, config: type[Settings], factory: str, help: str = "", prefix: str = "") -> Backend:
+    def add(self, name: str, config: type, factory: str, help: str = "", prefix: str = "") -> Backend:
         if name in self._entries:
             raise ValueError(f"{self.what} {name!r} is registered twice")
         entry = Backend(name, config, factory, help, prefix)

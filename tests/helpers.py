@@ -212,6 +212,17 @@ async def hold_instruction(bus: Bus, instruction: Instruction, timeout: float = 
         assert time.monotonic() < deadline, f"the service never took instruction {instruction.id}"
 
 
+async def wait_alive(bus: Bus, name: str, proc: "Proc", timeout: float = 30.0) -> None:
+    """Until service ``name``'s liveliness token is on ``bus``; fails at once if ``proc`` exits first."""
+    deadline = time.monotonic() + timeout
+    while not await bus.alive(bus.keys.key(f"health/{name}/*"), timeout_s=0.5):
+        if not proc.alive():
+            raise AssertionError(f"{name} exited early:\n{proc.output()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{name} never came up")
+        await asyncio.sleep(0.05)
+
+
 async def stop_and_check(proc: "Proc", out: "LineReader") -> None:
     """Stop a service and check it exited cleanly; its log is printed (pytest shows it on failure)."""
     proc.stop()

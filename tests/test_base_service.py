@@ -28,7 +28,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from common.bus import Traffic
 from common.messages import EStop, Scan, Velocity
-from tests.helpers import Proc, endpoint, free_port, put_until, router_bus
+from tests.helpers import Proc, endpoint, free_port, put_until, router_bus, wait_alive
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -226,13 +226,7 @@ async def test_base_subprocess_watchdog_estop_and_sigterm():
 
 
 async def wait_for_alive(bus, base: Proc, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not await bus.alive("health/base/*", timeout_s=0.5):
-        if not base.alive():
-            raise AssertionError(f"base exited early:\n{base.output()}")
-        if time.monotonic() > deadline:
-            raise AssertionError("base never came up")
-        await asyncio.sleep(0.05)
+    await wait_alive(bus, "base", base, timeout)
 
 
 async def test_reflexnav_estop_says_so_when_no_holder_confirms():

@@ -134,10 +134,11 @@ async def test_older_instruction_never_replaces_newer(bus_pair):
     a, b = bus_pair
     current = CurrentInstruction(b)
     await put_until(lambda: a.put(a.keys.cmd_instruction, Instruction(id=10, text="new", stamp_ns=2)), current.next)
-    a.put(a.keys.cmd_instruction, Instruction(id=9, text="old", stamp_ns=1))
     a.put(a.keys.cmd_instruction, Instruction(id=11, text="newer", stamp_ns=3))
     await wait_for(lambda: current.current().id == 11, 5.0, "id 11")
-    assert current.current().text == "newer"
+    a.put(a.keys.cmd_instruction, Instruction(id=9, text="old", stamp_ns=4))  # later, but an older id
+    await wait_for(lambda: current.sub.ignored >= 1, 5.0, "id 9 seen and ignored")
+    assert current.current().id == 11 and current.current().text == "newer"
 
 
 async def test_query_reaches_every_holder(bus_pair):

@@ -199,7 +199,8 @@ async def test_service_publishes_bands_at_the_requested_rate_over_zenoh(tmp_path
         try:
             await wait_for(lambda: len(arrivals) >= 1 or not proc.alive(), 30.0, "the first band")
             assert proc.alive()
-            await wait_for(lambda: len(arrivals) >= 12 or not proc.alive(), 15.0, "12 bands")
+            # 32 bands: well past a dozen, so a camera that stalls after a few frames cannot pass.
+            await wait_for(lambda: len(arrivals) >= 32 or not proc.alive(), 30.0, "32 bands")
         finally:
             proc.stop()
         assert proc.popen.returncode == 0, proc.output()
@@ -213,3 +214,5 @@ async def test_service_publishes_bands_at_the_requested_rate_over_zenoh(tmp_path
     print(f"{case}: {rate:.1f} bands/s received, median stamp interval {np.median(stamps) * 1e3:.0f} ms")
     assert 0.5 * rate_hz < rate < 1.25 * rate_hz
     assert np.median(stamps) > 0.8 / rate_hz  # the cap holds at the source's clock too
+    gaps = np.diff([t for t, _ in window])
+    assert gaps.max() < 4.0 / rate_hz, f"a {gaps.max():.2f} s gap: the stream stalled"  # steady, not bursts

@@ -373,3 +373,23 @@ def test_calibrate_commands_unwarp_and_stitch_a_frame(tmp_path, capsys):
     assert cv2.imread(str(tmp_path / "band.png")).shape == (200, 800, 3)
     assert calibrate.main(["stitch", str(tmp_path / "nope.png"), "--out", str(tmp_path / "b.png")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_the_blend_ramp_spans_its_width_and_no_more():
+    from services.camera.stitch import blend_weights, default_blend_width
+
+    width = 0.2
+    m1 = np.full(7, 0.3)
+    m0 = m1 + np.array([-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3])
+    w0, w1 = blend_weights(m0, m1, width)
+    # 0.5 on the seam (equal margins), linear in the margin difference, reaching 0 and 1 at ±width
+    assert w0.tolist() == pytest.approx([0.0, 0.0, 0.25, 0.5, 0.75, 1.0, 1.0])
+    assert (w0 + w1).tolist() == pytest.approx([1.0] * 7)
+    # The default ramp is the whole overlap: mean field of view − π.
+    cal = Calibration()
+    fov = (cal.lenses[0].fov_rad + cal.lenses[1].fov_rad) / 2
+    assert default_blend_width(cal) == pytest.approx(fov - math.pi)
+    # In a stitched band the blended area grows with the ramp's width.
+    narrow = FisheyeStitcher(Calibration(blend_width_rad=0.02), FRAME, BAND).overlap_fraction
+    wide = FisheyeStitcher(Calibration(blend_width_rad=default_blend_width(cal)), FRAME, BAND).overlap_fraction
+    assert 0.0 < narrow < 0.5 * wide

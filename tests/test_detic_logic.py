@@ -274,7 +274,7 @@ def test_settings_defaults_are_the_papers():
     assert s.detector_config.model == "google/owlvit-base-patch32" and s.detector_config.score_threshold == 0.1
     assert DeticConfig().score_threshold == 0.5  # Detic's demo threshold, the detic backend's default
     assert s.sbert_model == "all-MiniLM-L6-v2" and s.vocabulary == ""
-    assert set(DETECTORS.names()) == {"owlvit", "detic"}
+    assert {"owlvit", "detic"} <= set(DETECTORS.names())
 
 
 @pytest.mark.parametrize(

@@ -78,10 +78,43 @@ def test_stale_scores_are_ignored_and_fallback_is_reported(clock):
 def test_receive_time_also_bounds_age(clock):
     """A remote clock stamping in the future cannot keep an old score alive."""
     ctl = ReflexController(ControlParams())
-    got = scores(clock, AHEAD)
-    future = Received(got.key, got.msg, got.received_ns)
-    clock.advance(2.0)
-    assert step(ctl, clock, clip=future, detic=None).velocity.reason == "stale"
+    ahead_ns = int(10e9)  # the scorer's clock is 10 s ahead of ours
+    msg = scores(clock, AHEAD).msg
+    msg = dataclasses.replace(msg, frame_stamp_ns=msg.frame_stamp_ns + ahead_ns, stamp_ns=msg.stamp_ns + ahead_ns)
+    future = Received("scores/clip", msg, clock.time_ns())  # arrived now, stamped 10 s from now
+    assert step(ctl, clock, clip=future).velocity.reason == "track"  # fresh while it just arrived ...
+    clock.advance(0.9)
+    assert step(ctl, clock, clip=future).velocity.reason == "track"
+    clock.advance(0.2)  # ... stale 1 s after it arrived, however far ahead its stamp is
+    assert step(ctl, clock, clip=future).velocity.reason == "stale"
+
+
+def test_frame_stamp_also_bounds_age(clock):
+    """A score computed now for an old frame is as old as the frame."""
+    ctl = ReflexController(ControlParams())
+    msg = scores(clock, AHEAD, age_ms=1200).msg
+    assert step(ctl, clock, clip=Received("scores/clip", msg, clock.time_ns())).velocity.reason == "stale"
+
+
+def test_a_stale_scan_does_not_keep_the_corridor_clear(clock):
+    ctl = ReflexController(ControlParams(scan_timeout_ms=500.0))
+    scan = fresh_scan(clock)
+    clock.advance(0.45)
+    ahead = dict(clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
+    assert step(ctl, clock, scan=scan, **ahead).velocity.reason == "track"
+    clock.advance(0.1)  # 550 ms old: no longer fresh, so no forward motion
+    ahead = dict(clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
+    d = step(ctl, clock, scan=scan, **ahead)
+    assert d.velocity.reason == "blocked" and d.velocity.linear_x_mps == 0.0 and "no fresh scan" in d.note
+
+
+def test_turn_threshold_is_strict_at_its_boundary(clock):
+    one = [0.1] * 8
+    one[3] = 1.0  # heading exactly ψ_3 = π/8
+    at = ReflexController(ControlParams(fusion_mode="clip", turn_threshold_rad=math.pi / 8, require_scan=False))
+    above = ReflexController(ControlParams(fusion_mode="clip", turn_threshold_rad=math.pi / 8 + 1e-9, require_scan=False))
+    assert step(at, clock, clip=scores(clock, one), scan=None).velocity.linear_x_mps == 0.0  # |θ| < threshold, not <=
+    assert step(above, clock, clip=scores(clock, one), scan=None).velocity.linear_x_mps == 0.3
 
 
 def test_instruction_change_invalidates_old_scores(clock):

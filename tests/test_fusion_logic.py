@@ -197,3 +197,14 @@ def test_invalid_readings_are_ignored():
     ranges = np.full(N_RAYS, 0.01)  # below range_min: invalid, not an obstacle
     scan = Scan(1, FETCH_MIN, INC, 0.05, 25.0, ranges, sensor_x_m=LASER_X)
     assert corridor(scan, 0.0, HALF, 0.7).clear
+
+
+def test_stop_distance_is_strict_at_its_boundary():
+    # One return straight ahead at exactly 0.8 m from the base origin (0.565 m from the laser).
+    scan = Scan(1, 0.0, 0.0, 0.05, 25.0, (0.8 - LASER_X,), sensor_x_m=LASER_X)
+    assert corridor(scan, 0.0, HALF, 0.8).clear  # nearer than stop_distance_m blocks; at it does not
+    assert not corridor(scan, 0.0, HALF, 0.8 + 1e-9).clear
+    # and the corridor's edge: a return at exactly the half-width is inside
+    edge = fetch_scan(points=[(0.5, HALF)])
+    assert not corridor(edge, 0.0, HALF + 1e-6, 0.7).clear
+    assert corridor(edge, 0.0, HALF - 1e-3, 0.7).clear

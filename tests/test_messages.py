@@ -171,6 +171,22 @@ def test_fuzz_mutated_fields_decode_valid_or_raise_message_error(name, data):
         return
     # Whatever decodes is a valid message: it re-encodes and decodes to itself.
     assert type(msg).decode(out.encode()) == out
-    for value in dataclasses.asdict(out).values():
-        if isinstance(value, float):
-            assert not math.isnan(value)
+    for name_, value in dataclasses.asdict(out).items():
+        values = value if isinstance(value, tuple) else (value,)
+        for v in values:
+            if isinstance(v, float):
+                assert not math.isnan(v)
+                # Only Scan.ranges_m may hold an infinity, and only +inf (no return).
+                assert math.isfinite(v) or (name_ == "ranges_m" and v == math.inf), (name_, v)
+
+
+@pytest.mark.parametrize("as_array", [False, True], ids=["list", "numpy"])
+def test_minus_infinity_is_refused_where_plus_infinity_is_allowed(as_array):
+    ranges = [1.0, -math.inf, 2.0]
+    ranges = np.asarray(ranges) if as_array else ranges
+    with pytest.raises(MessageError, match=r"ranges_m\[1\]"):
+        Scan(1, -1.0, 0.5, 0.05, 25.0, ranges)
+    with pytest.raises(MessageError, match="ranges_m"):
+        Scan.decode(payload(VALID["scan"], ranges_m=[1.0, -math.inf]))
+    ok = Scan(1, -1.0, 0.5, 0.05, 25.0, np.asarray([1.0, math.inf]) if as_array else [1.0, math.inf])
+    assert ok.ranges_m == (1.0, math.inf)

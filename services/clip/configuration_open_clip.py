@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.settings import Settings, SettingsError, setting
+from services.clip.weights import ModelLoadError, resolve_weights
 
 
 @dataclass(frozen=True)
@@ -25,8 +26,6 @@ class OpenClipConfig(Settings):
             raise SettingsError("pretrained: must not be empty (a tag, a local path, or 'random')")
         # Local paths are checked here, at start and before the bus connects (no heavy import needed);
         # a hub tag can only be tried when the model loads.
-        from services.clip.loader import ModelLoadError, resolve_weights
-
         try:
             source = resolve_weights(self.pretrained, self.model)
         except ModelLoadError as exc:

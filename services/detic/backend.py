@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, Protocol, Sequence
 
 import numpy as np
 
-from common.scorer import ModelUnavailable
+from common.scorer import ModelUnavailable  # noqa: F401  (re-exported: the detectors raise it)
 
 if TYPE_CHECKING:
     from services.detic.vocabulary import Vocabulary
