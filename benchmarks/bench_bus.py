@@ -1,17 +1,20 @@
-"""Bus overhead: round-trip latency and 3 MB frame throughput, adapter vs raw zenoh.
+"""Bus overhead: round-trip latency and 3 MB frame throughput, adapter vs raw zenoh, network vs shared memory.
 
 Two processes on one host: this one holds a zenoh router on a free loopback
 port, a helper process (this module with ``--role``) is a client of it.
 Every figure is measured through raw zenoh and through the reflexnav bus
-adapter (typed messages, validation, hand-off to the event loop) in the same
-run, and reported with their ratio.
+adapter (typed messages, validation, hand-off to the event loop, on uvloop
+as the services run) in the same run, and reported with their ratio.
 
 * Round trip: a ~100-byte message to an echo process and back (raw: bytes
   echoed from zenoh's callback; adapter: a Velocity decoded, handed to the
   loop, re-encoded and published), median over many round trips.
 * Throughput: 2000x500 rgb8 frames (3 MB) published as fast as possible;
   the sink counts what it receives (raw: bytes; adapter: Frame decoded and
-  validated in a latest-only subscription); frames/s over the receive span.
+  validated in a latest-only subscription, its image viewed); frames/s over
+  the receive span. Twice: with shared memory (zenoh's default, and the
+  adapter writing frames straight into it) and with it off on both sides
+  (``--no-shm``: the network path, TCP over loopback).
 """
 
 from __future__ import annotations
@@ -29,28 +32,29 @@ import numpy as np
 
 from benchmarks.common import Row
 from common.bus import Traffic, ZenohBus
-from common.messages import Frame, Velocity
+from common.messages import Frame, FrameBuffer, Velocity
+from common.service import _run as run_loop
 from common.zconfig import BusOptions, zenoh_config
 
 PING, PONG, FRAME, RESULT = "bench/ping", "bench/pong", "bench/frame", "bench/result"
 
 
-def _client_config(endpoint: str):
-    return zenoh_config(BusOptions(mode="client", connect=(endpoint,)))
+def _client_config(endpoint: str, shm: bool = True):
+    return zenoh_config(BusOptions(mode="client", connect=(endpoint,), shm=shm))
 
 
 # -- helper process roles ----------------------------------------------------------------
-def role_echo_raw(endpoint: str) -> None:
+def role_echo_raw(endpoint: str, shm: bool) -> None:
     import zenoh
 
-    with zenoh.open(_client_config(endpoint)) as s:
+    with zenoh.open(_client_config(endpoint, shm)) as s:
         pub = s.declare_publisher(PONG, express=True)
         s.declare_subscriber(PING, lambda sample: pub.put(sample.payload))
         _serve_until_stdin_closes(s, lambda: {})
 
 
-async def role_echo_bus(endpoint: str) -> None:
-    async with ZenohBus(_client_config(endpoint)) as bus:
+async def role_echo_bus(endpoint: str, shm: bool) -> None:
+    async with ZenohBus(_client_config(endpoint, shm), shm=shm) as bus:
         sub = bus.subscribe_queued(PING, Velocity.decode, depth=16)
         pub = bus.publisher(PONG, Traffic.CONTROL)
         pump = asyncio.create_task(_echo(sub, pub))
@@ -82,18 +86,18 @@ class _Counter:
         return out
 
 
-def role_sink_raw(endpoint: str) -> None:
+def role_sink_raw(endpoint: str, shm: bool) -> None:
     import zenoh
 
     counter = _Counter()
-    with zenoh.open(_client_config(endpoint)) as s:
+    with zenoh.open(_client_config(endpoint, shm)) as s:
         s.declare_subscriber(FRAME, lambda sample: (sample.payload.to_bytes(), counter.hit()))
         _serve_until_stdin_closes(s, counter.take)
 
 
-async def role_sink_bus(endpoint: str) -> None:
+async def role_sink_bus(endpoint: str, shm: bool) -> None:
     counter = _Counter()
-    async with ZenohBus(_client_config(endpoint)) as bus:
+    async with ZenohBus(_client_config(endpoint, shm), shm=shm) as bus:
 
         def decode(payload: bytes) -> Frame:
             frame = Frame.decode(payload)
@@ -127,11 +131,12 @@ ROLES = {
 
 # -- the measuring side -------------------------------------------------------------------
 class _Helper:
-    def __init__(self, role: str, endpoint: str) -> None:
+    def __init__(self, role: str, endpoint: str, shm: bool = True) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "benchmarks.bench_bus", "--role", role, "--endpoint", endpoint],
+            [sys.executable, "-m", "benchmarks.bench_bus", "--role", role, "--endpoint", endpoint,
+             "--shm" if shm else "--no-shm"],
             stdin=subprocess.PIPE,
-        )
+        )  # fmt: skip
 
     def close(self) -> None:
         assert self.proc.stdin is not None
@@ -214,10 +219,10 @@ def _throughput(put, query, n: int) -> float:
     return (stats["count"] - 1) / (stats["last"] - stats["first"])
 
 
-def throughput_raw(session, endpoint: str, n: int, repeats: int) -> list[float]:
+def throughput_raw(session, endpoint: str, n: int, repeats: int, shm: bool) -> list[float]:
     import zenoh
 
-    helper = _Helper("sink-raw", endpoint)
+    helper = _Helper("sink-raw", endpoint, shm)
     pub = session.declare_publisher(FRAME, congestion_control=zenoh.CongestionControl.DROP)
     payload = np.random.default_rng(0).integers(0, 255, 2000 * 500 * 3, dtype=np.uint8).tobytes()
 
@@ -236,13 +241,14 @@ def throughput_raw(session, endpoint: str, n: int, repeats: int) -> list[float]:
         helper.close()
 
 
-async def throughput_bus(bus: ZenohBus, endpoint: str, n: int, repeats: int) -> list[float]:
-    helper = _Helper("sink-bus", endpoint)
+async def throughput_bus(bus: ZenohBus, endpoint: str, n: int, repeats: int, shm: bool) -> list[float]:
+    helper = _Helper("sink-bus", endpoint, shm)
     pub = bus.publisher(FRAME)
-    image = np.random.default_rng(0).integers(0, 255, (500, 2000, 3), dtype=np.uint8)
+    buffer = FrameBuffer(2000, 500, "rgb8")  # as the camera: the band is written into the payload in place
+    buffer.pixels[:] = np.random.default_rng(0).integers(0, 255, (500, 2000, 3), dtype=np.uint8)
 
     def put() -> None:
-        pub.put(Frame.from_image(image, seq=1, stamp_ns=time.time_ns()))
+        pub.put(buffer.seal(seq=1, stamp_ns=time.time_ns()))
 
     def query() -> dict:
         for reply in bus.session.get(RESULT, timeout=5.0):
@@ -266,6 +272,15 @@ async def throughput_bus(bus: ZenohBus, endpoint: str, n: int, repeats: int) -> 
         helper.close()
 
 
+async def _throughput_case(endpoint: str, shm: bool, n: int, repeats: int) -> tuple[float, float]:
+    """(raw frames/s, adapter frames/s) with shared memory on or off on both sides, same router."""
+    router = BusOptions(mode="router", connect=(), listen=(endpoint,), shm=shm)
+    async with ZenohBus(zenoh_config(router), shm=shm) as bus:
+        raw = await asyncio.to_thread(throughput_raw, bus.session, endpoint, n, repeats, shm)
+        adapter = await throughput_bus(bus, endpoint, n, repeats, shm)
+    return statistics.median(raw), statistics.median(adapter)
+
+
 async def _measure(quick: bool) -> list[Row]:
     from tests.helpers import free_port
 
@@ -276,31 +291,36 @@ async def _measure(quick: bool) -> list[Row]:
     async with ZenohBus(zenoh_config(router)) as bus:
         raw_rtt = await asyncio.to_thread(rtt_raw, bus.session, endpoint, n_rtt)
         bus_rtt = await rtt_bus(bus, endpoint, n_rtt)
-        raw_fps = await asyncio.to_thread(throughput_raw, bus.session, endpoint, n_frames, repeats)
-        bus_fps = await throughput_bus(bus, endpoint, n_frames, repeats)
+    shm_raw, shm_bus = await _throughput_case(f"tcp/127.0.0.1:{free_port()}", True, n_frames, repeats)
+    net_raw, net_bus = await _throughput_case(f"tcp/127.0.0.1:{free_port()}", False, n_frames, repeats)
     r_raw, r_bus = statistics.median(raw_rtt) * 1e6, statistics.median(bus_rtt) * 1e6
-    f_raw, f_bus = statistics.median(raw_fps), statistics.median(bus_fps)
+    ratio = lambda a, b: a / b if b else float("nan")  # noqa: E731
     return [
         Row("round trip, raw zenoh", r_raw, "us", f"median of {len(raw_rtt)}"),
-        Row("round trip, bus adapter", r_bus, "us", f"median of {len(bus_rtt)}"),
+        Row("round trip, bus adapter", r_bus, "us", f"median of {len(bus_rtt)}; uvloop, as the services"),
         Row("round trip ratio adapter/raw", r_bus / r_raw, "x", "same run"),
-        Row("3 MB frames, raw zenoh", f_raw, "frames/s", f"median of {repeats} bursts of {n_frames}"),
-        Row("3 MB frames, bus adapter", f_bus, "frames/s", "Frame encode + decode/validate + image view"),
-        Row("3 MB throughput ratio adapter/raw", f_bus / f_raw if f_raw else float("nan"), "x", "same run"),
+        Row("3 MB frames, raw zenoh, shared memory on", shm_raw, "frames/s", f"zenoh's default; median of {repeats} bursts of {n_frames}"),
+        Row("3 MB frames, bus adapter, shared memory on", shm_bus, "frames/s", "frames written into zenoh shm; decode = header + view"),
+        Row("3 MB throughput ratio adapter/raw, shm on", ratio(shm_bus, shm_raw), "x", "same run"),
+        Row("3 MB frames, raw zenoh, network", net_raw, "frames/s", "shared memory off on both sides"),
+        Row("3 MB frames, bus adapter, network (--no-shm)", net_bus, "frames/s", "shared memory off on both sides"),
+        Row("3 MB throughput ratio adapter/raw, network", ratio(net_bus, net_raw), "x", "same run"),
+        Row("3 MB frames, adapter shm / adapter network", ratio(shm_bus, net_bus), "x", "same run"),
     ]
 
 
 def run(quick: bool = False) -> list[Row]:
-    return asyncio.run(_measure(quick))
+    return run_loop(_measure(quick))
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
     parser.add_argument("--role", choices=sorted(ROLES), required=True)
     parser.add_argument("--endpoint", required=True)
+    parser.add_argument("--shm", action=argparse.BooleanOptionalAction, default=True)
     args = parser.parse_args()
     fn = ROLES[args.role]
     if asyncio.iscoroutinefunction(fn):
-        asyncio.run(fn(args.endpoint))
+        run_loop(fn(args.endpoint, args.shm))
     else:
-        fn(args.endpoint)
+        fn(args.endpoint, args.shm)

@@ -4,11 +4,15 @@ Figures (each a median over repeated runs after warm-up, ``cv2.setNumThreads(1)`
 
 * stitch alone, 3008x1504, 2176x1088 (the default mode) and 1472x736 dual fisheye → 2000x500 band, with a
   calibration that has vignetting and alignment warps (all four steps);
-* encoding the band: JPEG q90 (across hosts) and rgb8 (one host);
-* the service from source to publish: read a JPEG frame from disk (as
-  OpenCV decodes the camera's MJPEG), stitch, encode, wrap in a Frame and
-  put it on a zenoh publisher whose subscriber sits behind a router in the
-  same process (zenoh's own I/O threads are not pinned).
+* decoding the camera's 3008x1504 MJPEG frame: libjpeg-turbo through
+  simplejpeg (accurate, and fast DCT + upsampling, with the PSNR between
+  them) against OpenCV's ``imdecode``, same run;
+* encoding the band: JPEG q90 (across hosts), and the raw payload (one host:
+  the band written straight into the bytes that travel, so only the header);
+* the service from source to publish: a JPEG frame as the camera hands it
+  over (still compressed), decoded, stitched into the payload, and put on a
+  zenoh publisher whose subscriber sits behind a router in the same process
+  (zenoh's own I/O threads are not pinned).
 
 The scene is a synthetic panorama with texture, looked at through the
 service's own lens model (``render_dual_fisheye``).
@@ -27,8 +31,9 @@ import numpy as np
 
 from benchmarks.common import Row, median_time_s
 from services.camera.calibration import Calibration, Lens
-from services.camera.service import Pipeline, Settings, encode_band
+from common.messages import FrameBuffer, encode_jpeg
 from services.camera.configuration_sources import ImagesConfig
+from services.camera.service import Pipeline, Settings
 from services.camera.sources import Grabbed, ImageSource, SourceContext
 from services.camera.stitch import BandGeometry, FisheyeStitcher, render_dual_fisheye
 from services.camera.synthetic import SyntheticBand
@@ -50,6 +55,30 @@ def realistic_calibration() -> Calibration:
     return Calibration(
         lenses=(Lens("front", vignetting=vignetting), Lens("rear", yaw_rad=math.pi, vignetting=vignetting, warp=warp))
     )
+
+
+def _decode_rows(frame: np.ndarray, repeats: int) -> list[Row]:
+    import simplejpeg
+
+    ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    data = buf.tobytes()
+    h, w = frame.shape[:2]
+    out = np.empty((h, w, 3), np.uint8)
+    accurate = lambda: simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out)  # noqa: E731
+    fast = lambda: simplejpeg.decode_jpeg(data, colorspace="RGB", fastdct=True, fastupsample=True, buffer=out)  # noqa: E731
+    t_cv = median_time_s(lambda: cv2.imdecode(buf, cv2.IMREAD_COLOR), repeats=repeats)
+    t_acc = median_time_s(accurate, repeats=repeats)
+    t_fast = median_time_s(fast, repeats=repeats)
+    a = simplejpeg.decode_jpeg(data, colorspace="RGB").astype(np.float64)
+    b = simplejpeg.decode_jpeg(data, colorspace="RGB", fastdct=True, fastupsample=True).astype(np.float64)
+    psnr = 10 * math.log10(255.0**2 / max(float(np.mean((a - b) ** 2)), 1e-12))
+    note = f"{w}x{h} q90, {len(data) / 1e3:.0f} kB"
+    return [
+        *_rows(f"MJPEG decode {w}x{h}, OpenCV imdecode", t_cv, note),
+        *_rows(f"MJPEG decode {w}x{h}, libjpeg-turbo accurate", t_acc, note),
+        *_rows(f"MJPEG decode {w}x{h}, libjpeg-turbo fast DCT+upsampling", t_fast, f"{note}; {psnr:.1f} dB vs accurate"),
+        Row("MJPEG decode: OpenCV / libjpeg-turbo fast", t_cv / t_fast, "x", "same run, same frame"),
+    ]
 
 
 def _rows(name: str, seconds: float, note: str) -> list[Row]:
@@ -75,12 +104,15 @@ def run(quick: bool) -> list[Row]:
     t = median_time_s(lambda: plain(frames[INPUTS[0]], out), repeats=repeats * 2, warmup=5)
     rows += _rows("stitch 3008x1504 -> 2000x500, no vignetting", t, "ideal Air calibration: no gain multiply")
 
+    rows += _decode_rows(frames[INPUTS[0]], repeats)
     stitched = FisheyeStitcher(cal, INPUTS[0], band)(frames[INPUTS[0]])
-    size_kb = len(encode_band(stitched, "jpeg", 90)) / 1e3
-    t = median_time_s(lambda: encode_band(stitched, "jpeg", 90), repeats=repeats)
+    size_kb = len(encode_jpeg(stitched, "bgr", 90)) / 1e3
+    t = median_time_s(lambda: encode_jpeg(stitched, "bgr", 90), repeats=repeats)
     rows += _rows("JPEG encode q90 2000x500", t, f"{size_kb:.0f} kB per band")
-    t = median_time_s(lambda: encode_band(stitched, "rgb8", 90), repeats=repeats)
-    rows += _rows("rgb8 encode 2000x500 (BGR->RGB, bytes)", t, "3000 kB per band")
+    buffer = FrameBuffer(band.width, band.height, "bgr8")
+    np.copyto(buffer.pixels, stitched)
+    t = median_time_s(lambda: buffer.seal(seq=1, stamp_ns=1, source="bench"), repeats=repeats)
+    rows.append(Row("raw payload 2000x500: seal (header only)", t * 1e3, "ms", "the band is written in place by the stitch"))
 
     rows += asyncio.run(_service_path(frames, repeats))
     return rows
@@ -98,7 +130,7 @@ async def _service_path(frames: dict[tuple[int, int], np.ndarray], repeats: int)
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     router = ZenohBus(zenoh_config(loopback_options(port, mode="router", listen=True)), keys=Keys())
-    client = ZenohBus(zenoh_config(BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))), keys=Keys())
+    client = ZenohBus(zenoh_config(BusOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))), keys=Keys(), shm=True)
     received = [0]
     lock = threading.Lock()
 
@@ -116,15 +148,15 @@ async def _service_path(frames: dict[tuple[int, int], np.ndarray], repeats: int)
                 cv2.imwrite(str(path), frames[size], [cv2.IMWRITE_JPEG_QUALITY, 90])
                 source = ImageSource(ImagesConfig(), str(path), SourceContext())
                 source.open()
-                for encoding in ("rgb8", "jpeg"):
+                for encoding in ("raw", "jpeg"):
                     settings = Settings(source=f"images:{path}", encoding=encoding)
                     pipeline = Pipeline(settings, realistic_calibration(), source.name, "fisheye")
                     seq = [0]
 
                     def one() -> None:
-                        frame = pipeline.process(Grabbed(source.read(), 0, seq[0]), seq[0])
-                        assert frame is not None
-                        pub.put(frame)
+                        payload = pipeline.process(Grabbed(source.read(), 0, seq[0], source.order), seq[0])
+                        assert payload is not None
+                        pub.put(payload)
                         seq[0] += 1
 
                     one()  # builds the maps
@@ -139,7 +171,7 @@ async def _service_path(frames: dict[tuple[int, int], np.ndarray], repeats: int)
                     await asyncio.sleep(0.2)
                     with lock:
                         delivered = received[0] - before
-                    note = f"MJPEG-like JPEG source; {delivered}/{repeats + 3} delivered through the router"
+                    note = f"JPEG frames as the camera hands them over; {delivered}/{repeats + 3} delivered through the router"
                     rows += _rows(f"service {size[0]}x{size[1]} file -> {encoding} publish", t, note)
                 source.close()
     return rows

@@ -72,10 +72,13 @@ class Received(Generic[T]):
     received_ns: int
 
 
-def _payload_bytes(msg: Message | bytes) -> bytes:
+def _payload_bytes(msg: Message | bytes | bytearray) -> bytes | bytearray:
+    """What zenoh puts: a message's encoding, or bytes/bytearray as they are (a FrameBuffer's payload: no copy)."""
     if isinstance(msg, Message):
         return msg.encode()
-    if isinstance(msg, (bytes, bytearray, memoryview)):
+    if isinstance(msg, (bytes, bytearray)):
+        return msg
+    if isinstance(msg, memoryview):
         return bytes(msg)
     raise TypeError(f"publish a Message or bytes, not {type(msg).__name__}")
 
@@ -431,8 +434,57 @@ class _TaskCloser:
 # ==================================================================================
 
 
+#: Payloads at least this large (frames) are written straight into zenoh shared memory when ``shm`` is on.
+SHM_MIN_BYTES = 64 * 1024
+#: The shared-memory pool of one process: a few 3 MB frames in flight (Docker's /dev/shm is 64 MB by default).
+SHM_POOL_BYTES = 32 * 1024 * 1024
+
+
+class _ShmWriter:
+    """Writes large payloads into a zenoh shared-memory pool, so a subscriber on this host reads them in place.
+
+    zenoh carries a shared-memory buffer to a subscriber on another host (or
+    one with shared memory off) over the network by itself, so this is never
+    wrong, only faster where it applies. An allocation the pool cannot serve
+    (every buffer still held by slow readers) falls back to a plain put rather
+    than block a real-time publisher; both are counted.
+    """
+
+    def __init__(self, pool_bytes: int) -> None:
+        self.pool_bytes = pool_bytes
+        self._provider: Any = None
+        self._broken = False
+        self.sent = 0
+        self.fallbacks = 0
+
+    def wrap(self, payload: bytes | bytearray) -> Any:
+        """``payload`` as a shared-memory buffer, or itself when that is not possible."""
+        if self._broken or len(payload) < SHM_MIN_BYTES:
+            return payload
+        import zenoh
+        from zenoh import shm
+
+        try:
+            if self._provider is None:
+                self._provider = shm.ShmProvider.default_backend(self.pool_bytes)
+            buf = self._provider.alloc(len(payload), policy=shm.GarbageCollect())
+        except zenoh.ZError as exc:
+            if self._provider is None:  # no shared memory on this host (no /dev/shm): the network it is
+                self._broken = True
+                log.warning("shared memory unavailable: frames go over the network", extra={"fields": {"reason": str(exc)}})
+            self.fallbacks += 1
+            return payload
+        buf[0 : len(payload)] = payload  # the one copy in; the subscriber's to_bytes() is the one copy out
+        self.sent += 1
+        return buf
+
+
 class ZenohBus(Bus):
-    """The bus over a zenoh session opened from ``config`` (see common.zconfig)."""
+    """The bus over a zenoh session opened from ``config`` (see common.zconfig).
+
+    With ``shm`` (the default of ``BusOptions``, ``--no-shm`` to turn it off)
+    frames and other large payloads are written into zenoh shared memory.
+    """
 
     def __init__(
         self,
@@ -442,12 +494,18 @@ class ZenohBus(Bus):
         *,
         open_retry: bool = False,
         describe: str = "",
+        shm: bool = False,
+        shm_pool_bytes: int = SHM_POOL_BYTES,
     ) -> None:
         super().__init__(clock, keys)
         self._config = config
         self._open_retry = open_retry
         self._describe = describe or "the configured endpoints"
         self.session: Any = None
+        #: Shared-memory writes and their fallbacks (None when shm is off).
+        self.shm = _ShmWriter(shm_pool_bytes) if shm else None
+        #: Large payloads that arrived in shared memory (read in place, not over a socket).
+        self.shm_received = 0
 
     async def _open(self) -> None:
         """Open the session; with ``open_retry``, wait (with backoff) for the router.
@@ -482,7 +540,11 @@ class ZenohBus(Bus):
     def _declare_subscriber(self, key: str, on_payload: Callable[[str, bytes], None]) -> Callable[[], None]:
         def callback(sample: Any) -> None:
             try:
-                on_payload(str(sample.key_expr), sample.payload.to_bytes())
+                payload = sample.payload
+                if len(payload) >= SHM_MIN_BYTES and payload.as_shm() is not None:
+                    self.shm_received += 1
+                # The one copy out of zenoh (ZBytes has no buffer protocol); decoders take views of it from here.
+                on_payload(str(sample.key_expr), payload.to_bytes())
             except Exception:  # never let an exception reach zenoh's thread
                 log.exception("subscriber callback failed", extra={"fields": {"key": key}})
 
@@ -502,9 +564,13 @@ class ZenohBus(Bus):
 
     def _declare_publisher(self, key: str, traffic: Traffic) -> Publisher:
         pub = self.session.declare_publisher(key, **self._publisher_options(traffic))
-        return Publisher(key, pub.put, pub.undeclare)
+        shm = self.shm
+        put = pub.put if shm is None else (lambda payload: pub.put(shm.wrap(payload)))
+        return Publisher(key, put, pub.undeclare)
 
     def _put(self, key: str, payload: bytes, traffic: Traffic) -> None:
+        if self.shm is not None:
+            payload = self.shm.wrap(payload)
         self.session.put(key, payload, **self._publisher_options(traffic))
 
     def _declare_queryable(self, key: str, provide: Callable[[], Iterable[tuple[str, bytes]]]) -> Callable[[], None]:

@@ -28,15 +28,13 @@ import time
 from importlib import metadata
 from typing import Sequence
 
-import msgpack
-
 from common.bus import BusUnavailable, Traffic, ZenohBus
 from common.cliparse import EXIT_USAGE, Command, Parser, usage_error
 from common.instruction import next_instruction_id
 from common.keys import Keys
 from common.launcher import DEFAULT_LISTEN, SERVICES, LaunchPlan, RouterUnavailable, parse_extra_args, router_options, up
 from common.log import add_log_arguments, log_options, setup_logging
-from common.messages import MAX_LABEL_CHARS, MAX_SEQ, MODES, EStop, Instruction
+from common.messages import MAX_LABEL_CHARS, MAX_SEQ, MODES, EStop, Instruction, peek_header
 from common.zconfig import BusConfigError, add_bus_arguments, bus_options_from_args, init_zenoh_log, zenoh_config
 
 log = logging.getLogger("reflexnav")
@@ -138,11 +136,8 @@ async def estop(args: argparse.Namespace) -> int:
 
 # -- status -------------------------------------------------------------------------------
 def _stamp_of(payload: bytes) -> int | None:
-    try:
-        obj = msgpack.unpackb(payload, raw=False, max_map_len=64, max_array_len=100_000)
-    except Exception:
-        return None
-    stamp = obj.get("stamp_ns") if isinstance(obj, dict) else None
+    header = peek_header(payload)
+    stamp = header.get("stamp_ns") if header is not None else None
     return stamp if isinstance(stamp, int) else None
 
 

@@ -208,6 +208,7 @@ def router_options(plan: LaunchPlan, base: BusOptions | None = None) -> BusOptio
         config_file=base.config_file,
         cfg=base.cfg,
         namespace=plan.namespace,
+        shm=base.shm,
     )
 
 

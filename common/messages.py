@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Self
 
@@ -36,7 +37,7 @@ MAX_TEXT_CHARS = 4096
 MAX_LABEL_CHARS = 256
 MAX_SENTENCE_CHARS = 8192
 
-ENCODINGS = ("jpeg", "rgb8")
+ENCODINGS = ("jpeg", "rgb8", "bgr8")
 REASONS = ("track", "blocked", "stale", "idle", "estop")
 #: Fusion modes (paper: ALL, CLIP, Detic); "" in an Instruction means "the fusion default".
 MODES = ("all", "clip", "detic")
@@ -236,31 +237,127 @@ class Message:
             raise MessageError(f"{name}: invalid ({type(exc).__name__}: {exc})") from None
 
 
+def _buffer_check(max_len: int) -> Check:
+    """Bytes-like pixels, kept as they are (a memoryview into a received payload stays a view: no copy)."""
+
+    def check(name: str, x: Any) -> bytes | memoryview:
+        if isinstance(x, (bytearray, memoryview)):
+            x = memoryview(x).cast("B") if isinstance(x, memoryview) and x.format != "B" else memoryview(x)
+            if not x.c_contiguous:
+                raise _fail(name, "a buffer must be contiguous")
+        elif not isinstance(x, bytes):
+            raise _fail(name, f"expected bytes, got {type(x).__name__}")
+        if len(x) > max_len:
+            raise _fail(name, f"{len(x)} bytes, at most {max_len}")
+        return x
+
+    return check
+
+
+#: The first bytes of a frame payload (schema v2): "RX" + "F2".
+FRAME_MAGIC = b"RXF2"
+_FRAME_PREFIX = struct.Struct("<4sII")  # magic, header length, pixel offset
+#: Bytes a FrameBuffer reserves for prefix + header (a header is ~120 bytes plus the source name).
+FRAME_HEADER_SPACE = 512
+#: Raw pixel encodings, by channel order; "jpeg" decodes to RGB.
+RAW_ENCODINGS = {"rgb8": "rgb", "bgr8": "bgr"}
+
+
 @dataclass(frozen=True)
 class Frame(Message):
     """One equirectangular band (or a raw fisheye frame on ``frames/fisheye``).
 
-    ``data`` is ``height*width*3`` RGB bytes (row-major) for ``rgb8``, or a JPEG
-    file for ``jpeg``.
+    ``data`` is ``height*width*3`` bytes, row-major, in the camera's own
+    channel order (``rgb8`` or ``bgr8``), or a JPEG file (``jpeg``).
+
+    On the wire the pixels are not inside msgpack (docs/design.md, "Frames on
+    the wire"): a 12-byte prefix (``RXF2``, the header's length, the pixels'
+    offset), the msgpack header (``v`` 2 and every field but ``data``, plus
+    ``size``), then the pixels. Decoding is one small header parse and a view
+    of the received buffer; a frame of schema v1 (pixels inside one msgpack
+    map) is refused with a reason that says so.
     """
+
+    VERSION: ClassVar[int] = 2
 
     seq: int = _field(SEQ)
     stamp_ns: int = _field(STAMP)
     width: int = _field(_int_check(1, MAX_SIDE_PX))
     height: int = _field(_int_check(1, MAX_SIDE_PX))
     encoding: str = _field(_str_check(16, ENCODINGS))
-    data: bytes = _field(_bytes_check(MAX_PAYLOAD_BYTES))
+    data: bytes | memoryview = _field(_buffer_check(MAX_PAYLOAD_BYTES))
     source: str = _field(_str_check(256), "")
 
     def _check(self) -> None:
         pixels = self.width * self.height
         if pixels > MAX_PIXELS:
             raise MessageError(f"width x height: {self.width}x{self.height} exceeds {MAX_PIXELS} pixels")
-        if self.encoding == "rgb8" and len(self.data) != pixels * 3:
-            raise MessageError(f"data: rgb8 {self.width}x{self.height} needs {pixels * 3} bytes, got {len(self.data)}")
-        if self.encoding == "jpeg" and not self.data.startswith(b"\xff\xd8"):
+        if self.encoding in RAW_ENCODINGS and len(self.data) != pixels * 3:
+            raise MessageError(
+                f"data: {self.encoding} {self.width}x{self.height} needs {pixels * 3} bytes, got {len(self.data)}"
+            )
+        if self.encoding == "jpeg" and bytes(self.data[:2]) != b"\xff\xd8":
             raise MessageError("data: not a JPEG stream (no SOI marker)")
 
+    # -- the wire -----------------------------------------------------------------------
+    def _header(self) -> bytes:
+        fields = {"v": self.VERSION, "seq": self.seq, "stamp_ns": self.stamp_ns, "width": self.width,
+                  "height": self.height, "encoding": self.encoding, "source": self.source, "size": len(self.data)}  # fmt: skip
+        return msgpack.packb(fields, use_bin_type=True)
+
+    def encode(self) -> bytes:
+        header = self._header()
+        offset = _FRAME_PREFIX.size + len(header)
+        return b"".join((_FRAME_PREFIX.pack(FRAME_MAGIC, len(header), offset), header, self.data))
+
+    def to_dict(self) -> dict[str, Any]:
+        out = super().to_dict()
+        out["data"] = bytes(self.data)
+        return out
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Frame:
+        """Parse the prefix and header; ``data`` is a view of ``payload`` (no copy). Raises only MessageError."""
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise MessageError(f"Frame: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        view = memoryview(payload).cast("B") if isinstance(payload, memoryview) else memoryview(payload)
+        if len(view) < _FRAME_PREFIX.size or bytes(view[:4]) != FRAME_MAGIC:
+            first = view[0] if len(view) else None
+            if first is not None and (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
+                raise MessageError(
+                    "Frame: an old-format frame (schema v1: pixels inside one msgpack map); this reader takes "
+                    "schema v2 (header and pixels side by side): update the publisher"
+                )
+            raise MessageError("Frame: not a frame (no RXF2 prefix)")
+        _magic, header_len, offset = _FRAME_PREFIX.unpack_from(view)
+        if not _FRAME_PREFIX.size + header_len <= offset <= len(view) or header_len > FRAME_HEADER_SPACE:
+            raise MessageError(f"Frame: header of {header_len} bytes and pixels at {offset} do not fit a {len(view)}-byte payload")
+        try:
+            obj = msgpack.unpackb(
+                view[_FRAME_PREFIX.size : _FRAME_PREFIX.size + header_len], raw=False, strict_map_key=True,
+                max_bin_len=0, max_str_len=4096, max_array_len=0, max_map_len=16, max_ext_len=0,
+            )  # fmt: skip
+        except Exception as exc:
+            raise MessageError(f"Frame: header is not a msgpack map ({type(exc).__name__}: {exc})") from None
+        if not isinstance(obj, dict):
+            raise MessageError(f"Frame: header is a {type(obj).__name__}, not a map")
+        if obj.get("v") != cls.VERSION:
+            raise MessageError(f"Frame: schema version v={obj.get('v')!r}, expected {cls.VERSION}")
+        size = obj.pop("size", None)
+        if not isinstance(size, int) or size != len(view) - offset:
+            raise MessageError(f"Frame: header says {size!r} pixel bytes, the payload carries {len(view) - offset}")
+        kwargs = {f.name: obj[f.name] for f in dataclasses.fields(cls) if f.name in obj}
+        for f in dataclasses.fields(cls):
+            if f.name != "data" and f.name not in obj and f.default is dataclasses.MISSING:
+                raise MessageError(f"Frame: missing field {f.name!r}")
+        try:
+            return cls(data=view[offset:], **kwargs)
+        except MessageError as exc:
+            raise MessageError(f"Frame.{exc}") from None
+        except Exception as exc:  # defensive: a validator bug must not escape as another type
+            raise MessageError(f"Frame: invalid ({type(exc).__name__}: {exc})") from None
+
+    # -- pixels -------------------------------------------------------------------------
     @classmethod
     def from_image(
         cls,
@@ -269,36 +366,113 @@ class Frame(Message):
         seq: int,
         stamp_ns: int,
         encoding: str = "rgb8",
+        order: str = "rgb",
         jpeg_quality: int = 90,
         source: str = "",
     ) -> Frame:
-        """Wrap an HxWx3 uint8 RGB array, JPEG-encoding it if asked."""
+        """Wrap an HxWx3 uint8 array whose channels are in ``order`` (``rgb``/``bgr``).
+
+        ``jpeg`` encodes it; a raw encoding in the other order swaps the
+        channels (a copy: producers publish their own order instead).
+        """
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise MessageError(f"image: expected HxWx3 uint8 RGB, got {image.shape} {image.dtype}")
+            raise MessageError(f"image: expected HxWx3 uint8, got {image.shape} {image.dtype}")
+        if order not in ("rgb", "bgr"):
+            raise MessageError(f"order: {order!r} is not rgb or bgr")
         height, width = image.shape[:2]
         if encoding == "jpeg":
-            import cv2
-
-            ok, buf = cv2.imencode(".jpg", image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-            if not ok:
-                raise MessageError("image: JPEG encoding failed")
-            data = buf.tobytes()
+            data = encode_jpeg(image, order, jpeg_quality)
+        elif encoding in RAW_ENCODINGS:
+            pixels = image if RAW_ENCODINGS[encoding] == order else image[:, :, ::-1]
+            data = np.ascontiguousarray(pixels).tobytes()
         else:
-            data = np.ascontiguousarray(image).tobytes()
+            raise MessageError(f"encoding: {encoding!r} not one of {ENCODINGS}")
         return cls(seq=seq, stamp_ns=stamp_ns, width=width, height=height, encoding=encoding, data=data, source=source)
 
-    def image(self) -> np.ndarray:
-        """The frame as an HxWx3 uint8 RGB array (read-only for rgb8)."""
-        if self.encoding == "rgb8":
-            return np.frombuffer(self.data, dtype=np.uint8).reshape(self.height, self.width, 3)
-        import cv2
+    def image(self, order: str = "rgb") -> np.ndarray:
+        """The frame as an HxWx3 uint8 array in channel ``order`` (default RGB).
 
-        bgr = cv2.imdecode(np.frombuffer(self.data, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise MessageError("data: JPEG stream does not decode")
-        if bgr.shape[:2] != (self.height, self.width):
-            raise MessageError(f"data: JPEG is {bgr.shape[1]}x{bgr.shape[0]}, header says {self.width}x{self.height}")
-        return bgr[:, :, ::-1]
+        A raw frame gives a read-only view of its buffer (the other order is
+        a reversed-channel view: still no copy); a JPEG is decoded.
+        """
+        if self.encoding in RAW_ENCODINGS:
+            pixels = np.frombuffer(self.data, dtype=np.uint8).reshape(self.height, self.width, 3)
+            return pixels if RAW_ENCODINGS[self.encoding] == order else pixels[:, :, ::-1]
+        image = decode_jpeg(self.data, order)
+        if image.shape[:2] != (self.height, self.width):
+            raise MessageError(f"data: JPEG is {image.shape[1]}x{image.shape[0]}, header says {self.width}x{self.height}")
+        return image
+
+
+class FrameBuffer:
+    """A frame payload built in place: the producer writes pixels straight into the bytes that travel.
+
+    ``pixels`` is an HxWx3 uint8 view (channel order of ``encoding``) of a
+    bytearray laid out as the wire format; :meth:`seal` writes the header in
+    front and returns the payload without copying the pixels. Reuse one
+    buffer per frame size once the previous payload has been handed to the
+    bus (a put copies it, or writes it into shared memory).
+    """
+
+    def __init__(self, width: int, height: int, encoding: str = "rgb8") -> None:
+        if encoding not in RAW_ENCODINGS:
+            raise MessageError(f"encoding: a FrameBuffer holds raw pixels ({', '.join(RAW_ENCODINGS)}), not {encoding!r}")
+        self.width, self.height, self.encoding = width, height, encoding
+        self._buf = bytearray(FRAME_HEADER_SPACE + width * height * 3)
+        self.pixels = np.frombuffer(self._buf, dtype=np.uint8, offset=FRAME_HEADER_SPACE).reshape(height, width, 3)
+
+    def seal(self, *, seq: int, stamp_ns: int, source: str = "") -> bytearray:
+        """The payload of this frame (prefix, header, padding, the pixels as written), validated.
+
+        It is the buffer itself, not a copy: hand it to the bus before writing the next frame.
+        """
+        frame = Frame(seq, stamp_ns, self.width, self.height, self.encoding, memoryview(self._buf)[FRAME_HEADER_SPACE:], source)
+        header = frame._header()
+        end = _FRAME_PREFIX.size + len(header)
+        if end > FRAME_HEADER_SPACE:
+            raise MessageError(f"source: a header of {len(header)} bytes does not fit the frame's header space")
+        _FRAME_PREFIX.pack_into(self._buf, 0, FRAME_MAGIC, len(header), FRAME_HEADER_SPACE)
+        self._buf[_FRAME_PREFIX.size : end] = header
+        self._buf[end:FRAME_HEADER_SPACE] = bytes(FRAME_HEADER_SPACE - end)
+        return self._buf
+
+
+def peek_header(payload: bytes | bytearray | memoryview) -> dict[str, Any] | None:
+    """The fields of any message payload without its bulk (a frame's header; a small map), or None.
+
+    For tools that look at traffic (``reflexnav status``): bounded, never raises.
+    """
+    try:
+        view = memoryview(payload)
+        if bytes(view[:4]) == FRAME_MAGIC:
+            _magic, header_len, _offset = _FRAME_PREFIX.unpack_from(view)
+            obj = msgpack.unpackb(view[_FRAME_PREFIX.size : _FRAME_PREFIX.size + min(header_len, FRAME_HEADER_SPACE)])
+        else:
+            obj = msgpack.unpackb(view, raw=False, max_map_len=64, max_array_len=100_000, max_bin_len=16 << 20)
+    except Exception:
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def encode_jpeg(image: np.ndarray, order: str = "rgb", quality: int = 90) -> bytes:
+    """A JPEG file of an HxWx3 uint8 image in channel ``order`` (libjpeg-turbo through simplejpeg)."""
+    import simplejpeg
+
+    try:
+        return simplejpeg.encode_jpeg(np.ascontiguousarray(image), quality=int(quality), colorspace=order.upper())
+    except (ValueError, RuntimeError) as exc:
+        raise MessageError(f"image: JPEG encoding failed ({exc})") from None
+
+
+def decode_jpeg(data: bytes | memoryview, order: str = "rgb", *, fast: bool = False) -> np.ndarray:
+    """An HxWx3 uint8 image in ``order`` from a JPEG file; ``fast`` uses libjpeg-turbo's fast DCT and upsampling."""
+    import simplejpeg
+
+    try:
+        return simplejpeg.decode_jpeg(bytes(data) if isinstance(data, memoryview) else data, colorspace=order.upper(),
+                                      fastdct=fast, fastupsample=fast)  # fmt: skip
+    except (ValueError, RuntimeError) as exc:
+        raise MessageError(f"data: JPEG stream does not decode ({exc})") from None
 
 
 @dataclass(frozen=True)

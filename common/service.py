@@ -117,7 +117,10 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
 
     keys = Keys(bus_options.namespace)
     where = bus_options.describe()
-    bus = ZenohBus(config if config is not None else zenoh_config(bus_options), keys=keys, open_retry=True, describe=where)
+    bus = ZenohBus(
+        config if config is not None else zenoh_config(bus_options), keys=keys, open_retry=True, describe=where,
+        shm=bus_options.shm,
+    )
     try:
         async with bus:
             bus.declare_token(keys.health(name, instance_id()))

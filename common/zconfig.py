@@ -50,6 +50,8 @@ class BusOptions:
     #: Raw ``KEY:VALUE`` overrides, VALUE in JSON5 (e.g. ``transport/shared_memory/enabled:false``).
     cfg: tuple[str, ...] = ()
     namespace: str = ""
+    #: Large payloads (frames) through zenoh shared memory where the subscriber shares this host.
+    shm: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -118,6 +120,13 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, mode: bool = True, con
         help="raw zenoh config override, VALUE in JSON5, repeatable",
     )
     g.add_argument("--namespace", help="robot namespace prefix for every key (default: none, or $REFLEXNAV_NAMESPACE)")
+    g.add_argument(
+        "--shm",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="frames through zenoh shared memory to subscribers on this host; --no-shm: the network only "
+        "(default: on, or $REFLEXNAV_SHM)",
+    )
 
 
 def _split(value: str | None) -> tuple[str, ...] | None:
@@ -137,6 +146,12 @@ def bus_options_from_args(
     listen = tuple(args.listen) if args.listen else _split(env.get("REFLEXNAV_LISTEN"))
     mode = getattr(args, "zenoh_mode", None) or env.get("REFLEXNAV_ZENOH_MODE") or defaults.mode
     config_file = args.zenoh_config or env.get("REFLEXNAV_ZENOH_CONFIG") or None
+    shm = getattr(args, "shm", None)
+    if shm is None and "REFLEXNAV_SHM" in env:
+        raw = env["REFLEXNAV_SHM"].strip().lower()
+        if raw not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+            raise BusConfigError(f"environment variable REFLEXNAV_SHM={env['REFLEXNAV_SHM']!r}: expected true or false")
+        shm = raw in ("1", "true", "yes", "on")
     if config_file is not None and not Path(config_file).expanduser().is_file():
         raise BusConfigError(f"--zenoh-config {config_file}: no such file")
     return BusOptions(
@@ -147,6 +162,7 @@ def bus_options_from_args(
         config_file=config_file,
         cfg=tuple(args.cfg or ()),
         namespace=args.namespace if args.namespace is not None else env.get("REFLEXNAV_NAMESPACE", ""),
+        shm=defaults.shm if shm is None else shm,
     )
 
 
@@ -186,6 +202,8 @@ def zenoh_config(opts: BusOptions) -> Any:
     if opts.listen:
         insert("--listen", "listen/endpoints", json.dumps(list(opts.listen)))
     insert("--multicast-scouting", "scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
+    if not opts.shm:  # the network only: nor zenoh's own copy of large messages into shared memory
+        insert("--no-shm", "transport/shared_memory/enabled", "false")
     for item in opts.cfg:
         key, value = item.split(":", 1)
         insert(f"--cfg {item!r}", key.strip(), value.strip())

@@ -13,6 +13,7 @@ from services.camera.configuration_sources import ImagesConfig, UvcConfig, Video
 from services.camera.sources import (
     Grabber,
     ImageSource,
+    Jpeg,
     SourceContext,
     SourceEnded,
     SourceError,
@@ -28,6 +29,13 @@ CTX = SourceContext()
 
 def flat(value: int, size=(64, 32)) -> np.ndarray:
     return np.full((size[1], size[0], 3), value, np.uint8)
+
+
+def pixels(frame) -> np.ndarray:
+    """What a source read, as BGR pixels: a compressed frame decoded the way the camera service does."""
+    if isinstance(frame, Jpeg):
+        return cv2.imdecode(np.frombuffer(bytes(frame.data), np.uint8), cv2.IMREAD_COLOR)
+    return frame
 
 
 def write_video(path, values, fps=10.0, size=(64, 32)) -> None:
@@ -70,11 +78,11 @@ def test_image_folder_in_name_order_looping_and_skipping_bad_files(tmp_path, cap
     src = make_source(str(tmp_path), ImagesConfig(rate_hz=5.0))
     assert isinstance(src, ImageSource) and src.period_s == pytest.approx(0.2)
     src.open()
-    assert [int(src.read()[0, 0, 0]) for _ in range(7)] == [10, 20, 30, 10, 20, 30, 10]
+    assert [int(pixels(src.read())[0, 0, 0]) for _ in range(7)] == [10, 20, 30, 10, 20, 30, 10]
     assert any("does not decode" in r.getMessage() and "bb.png" in str(r.fields) for r in caplog.records)
     glob_src = ImageSource(ImagesConfig(), str(tmp_path / "[ac].png"), CTX)
     glob_src.open()
-    assert [int(glob_src.read()[0, 0, 0]) for _ in range(3)] == [10, 30, 10]
+    assert [int(pixels(glob_src.read())[0, 0, 0]) for _ in range(3)] == [10, 30, 10]
 
 
 def test_image_sources_that_cannot_work(tmp_path):
@@ -96,7 +104,9 @@ def test_video_file_plays_at_its_rate_then_ends_or_loops(tmp_path):
     assert isinstance(src, VideoSource)
     src.open()
     assert src.period_s == pytest.approx(0.1)
-    values = [int(src.read()[:, :, 0].mean()) for _ in range(5)]
+    first = src.read()
+    assert isinstance(first, Jpeg)  # an MJPEG video is handed over still compressed
+    values = [int(pixels(f)[:, :, 0].mean()) for f in [first] + [src.read() for _ in range(4)]]
     assert values == sorted(values) and abs(values[0] - 40) < 8 and abs(values[-1] - 200) < 8
     with pytest.raises(SourceEnded, match="ended after 5 frames"):
         src.read()
@@ -104,7 +114,7 @@ def test_video_file_plays_at_its_rate_then_ends_or_loops(tmp_path):
     looping = VideoSource(VideoConfig(loop=True, rate_hz=25.0), str(path), CTX)
     looping.open()
     assert looping.period_s == pytest.approx(0.04)
-    values = [int(looping.read()[:, :, 0].mean()) for _ in range(7)]
+    values = [int(pixels(looping.read())[:, :, 0].mean()) for _ in range(7)]
     assert abs(values[5] - 40) < 8 and abs(values[6] - 80) < 8  # back at the start
     looping.close()
 
@@ -140,7 +150,7 @@ def test_missing_device_is_a_clear_error():
 class FlakyDevice:
     """A live source that fails to open ``fail_opens`` times, then drops out after ``frames_per_session``."""
 
-    name, live, period_s, kind = "flaky", True, None, "fisheye"
+    name, live, period_s, kind, order = "flaky", True, None, "fisheye", "bgr"
 
     def __init__(self, fail_opens: int, frames_per_session: int) -> None:
         self.fail_opens, self.frames_per_session = fail_opens, frames_per_session

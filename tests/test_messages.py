@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 
 import msgpack
 import numpy as np
@@ -12,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.messages import (
+    FRAME_MAGIC,
     MESSAGE_FOR_KEY,
     Detections,
     EStop,
@@ -52,12 +54,31 @@ VALID = {
 TYPES = sorted({type(m) for m in VALID.values()}, key=lambda t: t.__name__)
 
 
+def pack(cls, d: dict) -> bytes:
+    """A payload of ``cls`` from a field map: a msgpack map, or for a Frame its header and pixels side by side."""
+    if cls is not Frame:
+        return msgpack.packb(d, use_bin_type=True)
+    d = dict(d)
+    data = d.pop("data", b"")
+    data = bytes(data) if isinstance(data, (bytes, bytearray, memoryview)) else b""
+    d.setdefault("size", len(data))
+    header = msgpack.packb(d, use_bin_type=True)
+    return FRAME_MAGIC + struct.pack("<II", len(header), 12 + len(header)) + header + data
+
+
+def header_of(payload: bytes) -> dict:
+    if payload.startswith(FRAME_MAGIC):
+        (n,) = struct.unpack_from("<I", payload, 4)
+        return msgpack.unpackb(payload[12 : 12 + n])
+    return msgpack.unpackb(payload)
+
+
 @pytest.mark.parametrize("name", sorted(VALID))
 def test_roundtrip(name):
     msg = VALID[name]
     back = type(msg).decode(msg.encode())
     assert back == msg
-    assert msgpack.unpackb(msg.encode())["v"] == 1
+    assert header_of(msg.encode())["v"] == (2 if name == "frame" else 1)
 
 
 def test_every_key_has_a_message_type():
@@ -79,7 +100,7 @@ def test_frame_image_roundtrip_rgb8_and_jpeg():
 def payload(msg, **changes):
     d = msg.to_dict()
     d.update(changes)
-    return msgpack.packb(d, use_bin_type=True)
+    return pack(type(msg), d)
 
 
 @pytest.mark.parametrize(
@@ -164,14 +185,14 @@ def test_fuzz_mutated_fields_decode_valid_or_raise_message_error(name, data):
             d.pop(field, None)
         else:
             d[field] = data.draw(msgpack_values)
-    raw = msgpack.packb(d, use_bin_type=True)
+    raw = pack(type(msg), d)
     try:
         out = type(msg).decode(raw)
     except MessageError:
         return
     # Whatever decodes is a valid message: it re-encodes and decodes to itself.
     assert type(msg).decode(out.encode()) == out
-    for name_, value in dataclasses.asdict(out).items():
+    for name_, value in ((f.name, getattr(out, f.name)) for f in dataclasses.fields(out)):
         values = value if isinstance(value, tuple) else (value,)
         for v in values:
             if isinstance(v, float):

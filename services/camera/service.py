@@ -5,7 +5,8 @@ Reads:     nothing from the bus; frames from ``--source`` (see sources.py):
            Insta360 Air, MJPEG), a video file, an image folder or glob.
 Publishes: ``frames/equirect`` (Frame, latest-only: the newest frame at up
            to ``max_rate_hz``, never a queue; ``stamp_ns`` = capture time;
-           ``rgb8`` on one host, ``jpeg`` across hosts);
+           ``--encoding raw`` (rgb8 or bgr8, the source's own channel order:
+           nothing is flipped) on one host, ``jpeg`` across hosts);
            ``frames/fisheye`` (Frame, JPEG of the raw camera frame) at
            ``fisheye_rate_hz`` when that is above 0, for debugging.
 Settings:  see :class:`Settings` or ``python -m services.camera --help``;
@@ -36,19 +37,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from common.bus import Bus, Publisher
 from common.clock import Backoff, RateCap
 from common.log import RateLimitedLog
-from common.messages import ENCODINGS, Frame
+from common.messages import Frame, FrameBuffer, encode_jpeg
 from common.settings import Settings as _Base
 from common.settings import SettingsError, backend, backend_config, setting
 from services.camera.calibration import Calibration, CalibrationError
 from services.camera.sources import (
     SOURCES,
     Grabbed,
+    Jpeg,
     Grabber,
     SourceContext,
     SourceEnded,
@@ -83,7 +84,10 @@ class Settings(_Base):
         0.0, "robot yaw of the front lens's axis, added to the calibration file's yaw_offset_rad", min=-TWO_PI, max=TWO_PI
     )
     max_rate_hz: float = setting(15.0, "publishing rate cap", min=0.1, max=240.0)
-    encoding: str = setting("rgb8", "frame encoding: rgb8 on one host, jpeg across hosts", choices=ENCODINGS)
+    encoding: str = setting(
+        "raw", "frame encoding: raw pixels in the camera's channel order (rgb8/bgr8) on one host, jpeg across hosts",
+        choices=("raw", "jpeg"),
+    )
     jpeg_quality: int = setting(90, "JPEG quality when encoding is jpeg", min=1, max=100)
     fisheye_rate_hz: float = setting(0.0, "also publish the raw frame as JPEG on frames/fisheye at this rate; 0 = off", min=0.0, max=60.0)
     retry_max_s: float = setting(5.0, "longest wait between attempts to reopen a live device", min=0.05, max=300.0)
@@ -116,32 +120,30 @@ class Settings(_Base):
 # ---------------------------------------------------------------------------------------
 
 
-def encode_band(band_bgr: np.ndarray, encoding: str, jpeg_quality: int) -> bytes:
-    """The Frame payload of a BGR band: RGB bytes, or a JPEG file."""
-    if encoding == "jpeg":
-        ok, buf = cv2.imencode(".jpg", band_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        if not ok:
-            raise ValueError("JPEG encoding failed")
-        return buf.tobytes()
-    return cv2.cvtColor(band_bgr, cv2.COLOR_BGR2RGB).tobytes()
-
-
 class Pipeline:
-    """A source frame to a ``Frame`` message: stitch (or resample), encode, wrap.
+    """A source frame to a ``frames/equirect`` payload: decode, stitch (or resample), encode.
 
-    The band maker is built from the first frame's size (the maps are the
-    heavy part, done once); a later frame of another size or type is logged
-    (rate-limited) and skipped. Not thread-safe: one frame at a time.
+    One path, in the source's own channel order: a compressed frame is
+    decoded by libjpeg-turbo straight to RGB (fast DCT and upsampling) into a
+    reused buffer; the band maker writes the band straight into the payload
+    that travels (:class:`common.messages.FrameBuffer`, ``rgb8`` or ``bgr8``
+    by the order), or into a scratch band that is JPEG-encoded. The maps are
+    built from the first frame's size (the heavy part, done once); a later
+    frame of another size or type is logged (rate-limited) and skipped. Not
+    thread-safe: one frame at a time, and each payload must be handed to the
+    bus before the next frame is processed (the buffer is reused).
     """
 
     def __init__(self, settings: Settings, calibration: Calibration, source_name: str, source_kind: str) -> None:
         self.settings = settings
         self.calibration = calibration
-        self.source_name = source_name
+        self.source_name = source_name[:256]
         self.kind = source_kind
         self.band = settings.band()
         self.maker: FisheyeStitcher | EquirectResampler | Passthrough | None = None
         self._out = np.empty(self.band.shape, np.uint8)
+        self._raw: dict[str, FrameBuffer] = {}
+        self._decoded: np.ndarray | None = None
         self._warn = RateLimitedLog(log)
         self.skipped = 0
 
@@ -156,15 +158,31 @@ class Pipeline:
                               "build_ms": round((time.perf_counter() - t0) * 1e3)}},
         )
 
-    def make_band(self, image: np.ndarray) -> np.ndarray | None:
-        """The BGR band of one source frame, or None (logged) when the frame does not fit."""
+    def decode(self, grabbed: Grabbed) -> tuple[np.ndarray, str] | None:
+        """The source frame as an image and its channel order; a JPEG is decoded to RGB. None (logged) if it does not."""
+        if not isinstance(grabbed.image, Jpeg):
+            return grabbed.image, grabbed.order
+        import simplejpeg
+
+        data = grabbed.image.data
+        try:
+            height, width, _, _ = simplejpeg.decode_jpeg_header(data)
+            if self._decoded is None or self._decoded.shape != (height, width, 3):
+                self._decoded = np.empty((height, width, 3), np.uint8)
+            simplejpeg.decode_jpeg(data, colorspace="RGB", fastdct=True, fastupsample=True, buffer=self._decoded)
+        except ValueError as exc:
+            return self._skip(f"JPEG frame does not decode ({exc})")
+        return self._decoded, "rgb"
+
+    def make_band(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
+        """The band of one source frame (into ``out`` if given), or None (logged) when the frame does not fit."""
         if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             return self._skip(f"expected HxWx3 uint8, got {getattr(image, 'shape', '?')} {getattr(image, 'dtype', type(image).__name__)}")
         if self.maker is None:
             self._build(image)
         assert self.maker is not None
         try:
-            return self.maker(image, self._out)
+            return self.maker(image, self._out if out is None else out)
         except FrameSizeError as exc:
             return self._skip(str(exc))
 
@@ -173,21 +191,42 @@ class Pipeline:
         self._warn.warning("skip", "frame skipped", source=self.source_name, reason=reason, skipped=self.skipped)
         return None
 
-    def process(self, grabbed: Grabbed, seq: int) -> Frame | None:
-        band = self.make_band(grabbed.image)
-        if band is None:
+    def process(self, grabbed: Grabbed, seq: int) -> bytes | bytearray | None:
+        """The payload of ``frames/equirect`` for one source frame, or None when it is skipped."""
+        decoded = self.decode(grabbed)
+        if decoded is None:
             return None
+        image, order = decoded
         s = self.settings
-        data = encode_band(band, s.encoding, s.jpeg_quality)
-        return Frame(seq=seq, stamp_ns=grabbed.stamp_ns, width=self.band.width, height=self.band.height,
-                     encoding=s.encoding, data=data, source=self.source_name[:256])
+        if s.encoding == "jpeg":
+            band = self.make_band(image)
+            if band is None:
+                return None
+            frame = Frame(seq, grabbed.stamp_ns, self.band.width, self.band.height, "jpeg",
+                          encode_jpeg(band, order, s.jpeg_quality), self.source_name)  # fmt: skip
+            return frame.encode()
+        encoding = "rgb8" if order == "rgb" else "bgr8"
+        buffer = self._raw.get(encoding)
+        if buffer is None:
+            buffer = self._raw[encoding] = FrameBuffer(self.band.width, self.band.height, encoding)
+        if self.make_band(image, buffer.pixels) is None:
+            return None
+        return buffer.seal(seq=seq, stamp_ns=grabbed.stamp_ns, source=self.source_name)
 
-    def fisheye(self, grabbed: Grabbed, seq: int) -> Frame:
-        """The raw frame as JPEG, for ``frames/fisheye``."""
-        image = grabbed.image
-        data = encode_band(image, "jpeg", self.settings.jpeg_quality)
-        return Frame(seq=seq, stamp_ns=grabbed.stamp_ns, width=image.shape[1], height=image.shape[0],
-                     encoding="jpeg", data=data, source=self.source_name[:256])
+    def fisheye(self, grabbed: Grabbed, seq: int) -> bytes | None:
+        """The raw frame as JPEG, for ``frames/fisheye`` (a compressed frame goes as it came)."""
+        if isinstance(grabbed.image, Jpeg):
+            import simplejpeg
+
+            data = bytes(grabbed.image.data)
+            try:
+                height, width, _, _ = simplejpeg.decode_jpeg_header(data)
+            except ValueError:
+                return None
+        else:
+            height, width = grabbed.image.shape[:2]
+            data = encode_jpeg(grabbed.image, grabbed.order, self.settings.jpeg_quality)
+        return Frame(seq, grabbed.stamp_ns, width, height, "jpeg", data, self.source_name).encode()
 
 
 # ---------------------------------------------------------------------------------------
@@ -282,11 +321,13 @@ async def _publish(
         if grabbed is None:
             continue
         last_ns = clock.monotonic_ns()
-        frame = await asyncio.to_thread(pipeline.process, grabbed, seq)
-        if frame is not None:
-            pub.put(frame)
+        payload = await asyncio.to_thread(pipeline.process, grabbed, seq)
+        if payload is not None:
+            pub.put(payload)
             seq += 1
         if fisheye_pub is not None and (last_fisheye_ns is None or last_ns - last_fisheye_ns >= fisheye_period_ns):
             last_fisheye_ns = last_ns
-            fisheye_pub.put(await asyncio.to_thread(pipeline.fisheye, grabbed, fisheye_seq))
-            fisheye_seq += 1
+            raw = await asyncio.to_thread(pipeline.fisheye, grabbed, fisheye_seq)
+            if raw is not None:
+                fisheye_pub.put(raw)
+                fisheye_seq += 1

@@ -8,8 +8,12 @@
 ``images:DIR|GLOB`` or a dir/glob/image :class:`ImageSource`, image files in name order, looping
 
 Each kind is an entry of :data:`SOURCES` with its own config
-(:mod:`services.camera.configuration_sources`). Every source gives HxWx3
-uint8 frames in OpenCV's BGR order; ``read`` blocks
+(:mod:`services.camera.configuration_sources`). ``read`` gives either an
+HxWx3 uint8 image in the source's own channel ``order`` (``rgb`` for the
+synthetic band, ``bgr`` for what OpenCV decodes), or a :class:`Jpeg` when
+the source can hand over its frames still compressed (an MJPEG camera or
+video, JPEG files): the camera service then decodes them itself, with
+libjpeg-turbo, straight to RGB. Nothing is flipped forth and back. ``read`` blocks
 until the next frame. Failures are :class:`SourceError` with a message that
 names the source; the end of a finite source is :class:`SourceEnded`. A
 ``live`` source (a device) is reopened with backoff by :class:`Grabber`; any
@@ -47,6 +51,13 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".p
 INSTA360_AIR_USB_ID = "2e1a:1000"
 
 
+@dataclass(frozen=True)
+class Jpeg:
+    """A frame still compressed: one JPEG file (bytes, or the 1-D uint8 array OpenCV hands over)."""
+
+    data: bytes | np.ndarray
+
+
 class SourceError(RuntimeError):
     """A source that cannot be opened or read; the message names it."""
 
@@ -64,10 +75,12 @@ class Source(Protocol):
     period_s: float | None
     #: What the frames are: ``fisheye`` (dual fisheye), ``equirect`` (a panorama) or ``band``.
     kind: str
+    #: Channel order of the images ``read`` returns (a Jpeg decodes to RGB).
+    order: str
 
     def open(self) -> None: ...
 
-    def read(self) -> np.ndarray: ...
+    def read(self) -> np.ndarray | Jpeg: ...
 
     def close(self) -> None: ...
 
@@ -92,6 +105,7 @@ class SyntheticSource:
 
     live = False
     kind = "band"
+    order = "rgb"
 
     def __init__(self, config: SyntheticConfig, arg: str, ctx: SourceContext) -> None:
         self.name = "synthetic"
@@ -108,15 +122,19 @@ class SyntheticSource:
 
     def read(self) -> np.ndarray:
         assert self._band is not None, "open() first"
-        rgb = self._band.render(time.monotonic() - self._t0)
-        return np.ascontiguousarray(rgb[:, :, ::-1])
+        return self._band.render(time.monotonic() - self._t0)  # RGB, as rendered
 
     def close(self) -> None:
         self._band = None
 
 
 class UvcSource:
-    """A UVC device through OpenCV's V4L2 backend, MJPEG at the requested mode."""
+    """A UVC device through OpenCV's V4L2 backend, MJPEG at the requested mode.
+
+    The MJPEG frames are taken still compressed (``CAP_PROP_CONVERT_RGB`` off)
+    and decoded by the service with libjpeg-turbo; a device that does not
+    hand them over that way is read decoded, in BGR.
+    """
 
     live = True
     period_s = None
@@ -126,8 +144,10 @@ class UvcSource:
         self.device: int | str = int(arg) if arg.isdigit() else arg
         self.name = f"uvc:{arg}"
         self.kind = ctx.kind
+        self.order = "bgr"
         self._config = config
         self._cap: cv2.VideoCapture | None = None
+        self._compressed = False
 
     @staticmethod
     def precheck(arg: str) -> None:
@@ -160,14 +180,23 @@ class UvcSource:
                 "device mode differs from the request",
                 extra={"fields": {"source": self.name, "asked": f"{c.width}x{c.height}", "got": f"{got[0]}x{got[1]}"}},
             )
+        self._compressed = bool(cap.set(cv2.CAP_PROP_CONVERT_RGB, 0))
         self._cap = cap
 
-    def read(self) -> np.ndarray:
+    def read(self) -> np.ndarray | Jpeg:
         if self._cap is None:
             raise SourceError(f"{self.name}: not open")
         ok, frame = self._cap.read()
         if not ok or frame is None:
             raise SourceError(f"{self.name}: no frame (device disconnected?)")
+        if self._compressed:
+            if frame.ndim <= 2 and frame.size > 2 and frame.flat[0] == 0xFF and frame.flat[1] == 0xD8:
+                return Jpeg(frame.reshape(-1))
+            # Not MJPEG after all (a YUYV mode): let OpenCV decode from the next frame on.
+            self._compressed = False
+            self._cap.set(cv2.CAP_PROP_CONVERT_RGB, 1)
+            log.info("device does not hand over MJPEG: decoding with OpenCV", extra={"fields": {"source": self.name}})
+            return self.read()
         return frame
 
     def close(self) -> None:
@@ -177,9 +206,15 @@ class UvcSource:
 
 
 class VideoSource:
-    """A video file, played at its own rate (or ``fps``), optionally looping."""
+    """A video file, played at its own rate (or ``rate_hz``), optionally looping.
+
+    An MJPEG video's frames are handed over still compressed (OpenCV's raw
+    packets), for the service's own JPEG decoder; any other codec is decoded
+    by OpenCV, in BGR.
+    """
 
     live = False
+    order = "bgr"
 
     def __init__(self, config: VideoConfig, arg: str, ctx: SourceContext) -> None:
         if not arg:
@@ -216,11 +251,25 @@ class VideoSource:
         native = cap.get(cv2.CAP_PROP_FPS)
         fps = self._config.rate_hz or (native if native and 0 < native <= 1000 else 30.0)
         self.period_s = 1.0 / fps
+        self._mjpeg = int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") == b"MJPG"
+        if self._mjpeg:  # reopen in raw-packet mode: every packet of an MJPEG stream is a JPEG file
+            cap.release()
+            cap = self._raw_capture()
+            ok, first = cap.read()
         self._cap = cap
         self._pending: np.ndarray | None = first
         self.frames_read = 0
 
-    def read(self) -> np.ndarray:
+    def _raw_capture(self) -> cv2.VideoCapture:
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.set(cv2.CAP_PROP_FORMAT, -1):
+            self._mjpeg = False
+        return cap
+
+    def _wrap(self, frame: np.ndarray) -> np.ndarray | Jpeg:
+        return Jpeg(frame.reshape(-1)) if self._mjpeg else frame
+
+    def read(self) -> np.ndarray | Jpeg:
         if self._cap is None:
             raise SourceError(f"{self.name}: not open")
         frame, self._pending = self._pending, None
@@ -228,14 +277,14 @@ class VideoSource:
             ok, frame = self._cap.read()
             if (not ok or frame is None) and self._config.loop:
                 self._cap.release()  # reopening rewinds every container; seeking does not
-                self._cap = cv2.VideoCapture(str(self.path))
+                self._cap = self._raw_capture() if self._mjpeg else cv2.VideoCapture(str(self.path))
                 ok, frame = self._cap.read()
             if not ok:
                 frame = None
         if frame is None:
             raise SourceEnded(f"{self.name}: ended after {self.frames_read} frames")
         self.frames_read += 1
-        return frame
+        return self._wrap(frame)
 
     def close(self) -> None:
         if self._cap is not None:
@@ -246,11 +295,14 @@ class VideoSource:
 class ImageSource:
     """Image files (a folder, a glob, or one file) in name order, looping forever.
 
-    An image that does not decode is logged and skipped; a source none of
-    whose images decode is an error.
+    JPEG files are handed over still compressed (their header is checked
+    here), other images decoded by OpenCV in BGR. An image that does not
+    decode is logged and skipped; a source none of whose images decode is an
+    error.
     """
 
     live = False
+    order = "bgr"
 
     def __init__(self, config: ImagesConfig, arg: str, ctx: SourceContext) -> None:
         if not arg:
@@ -293,7 +345,7 @@ class ImageSource:
             self._next = (self._next + 1) % len(self.paths)
             if path in self._bad:
                 continue
-            frame = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            frame = _read_image(path)
             if frame is not None:
                 return frame
             self._bad.add(path)
@@ -302,6 +354,20 @@ class ImageSource:
 
     def close(self) -> None:
         self.paths = []
+
+
+def _read_image(path: Path) -> np.ndarray | Jpeg | None:
+    """A JPEG file as it is (when its header parses), any other image decoded by OpenCV; None if neither works."""
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        import simplejpeg
+
+        try:
+            data = path.read_bytes()
+            simplejpeg.decode_jpeg_header(data)
+            return Jpeg(data)
+        except (OSError, ValueError):
+            return None
+    return cv2.imread(str(path), cv2.IMREAD_COLOR)
 
 
 def _is_glob(s: str) -> bool:
@@ -379,9 +445,11 @@ def make_source(spec: str, config: Any = None, ctx: SourceContext | None = None)
 class Grabbed:
     """One frame off the source, stamped (wall clock, ns) when it was read."""
 
-    image: np.ndarray
+    #: An image in the source's channel ``order``, or a frame still compressed.
+    image: np.ndarray | Jpeg
     stamp_ns: int
     index: int
+    order: str = "bgr"
 
 
 class Grabber:
@@ -469,7 +537,7 @@ class Grabber:
                     self._backoff.reset()
                     first = False
                 self.frames += 1
-                self._deliver(Grabbed(image, stamp, self.frames))
+                self._deliver(Grabbed(image, stamp, self.frames, src.order))
                 if src.period_s:
                     next_t += src.period_s
                     wait = next_t - time.monotonic()

@@ -331,7 +331,10 @@ class Passthrough:
 
     def __call__(self, frame: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         self.check(frame)
-        return frame
+        if out is None:
+            return frame
+        np.copyto(out, frame)
+        return out
 
 
 def band_maker(
