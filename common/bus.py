@@ -316,7 +316,7 @@ class Bus(ABC):
         sub._undeclare = self._declare_subscriber(key, sub._on_payload)
         self._closables.append(sub)
         if fetch_current:
-            self._spawn(self._fetch_into(sub, fetch_timeout_s))
+            self.spawn(self._fetch_into(sub, fetch_timeout_s))
         return sub
 
     def subscribe_queued(self, key: str, decoder: Decoder[T], depth: int = 8) -> QueuedSubscription[T]:
@@ -337,7 +337,8 @@ class Bus(ABC):
         for key, payload in await self.query_raw(sub.key, timeout_s):
             sub.offer(key, payload)
 
-    def _spawn(self, coro: Any) -> None:
+    def spawn(self, coro: Any) -> None:
+        """Run ``coro`` on the bus's loop until it ends or the bus closes."""
         task = self.loop.create_task(coro)
         self._closables.append(_TaskCloser(task))
 

@@ -1,27 +1,94 @@
-"""The latched e-stop state, as the base, fusion and the launcher hold it.
+"""The latched e-stop state, as the base, fusion and the launcher hold it: no clock can defeat it.
 
-``cmd/estop`` is latched: an engaged e-stop holds until a release with a
-later stamp. Every holder answers queries on the key, so a process that
-(re)starts while the e-stop is engaged learns it at once.
+``cmd/estop`` is latched, and its rule is the receiver's, not the sender's
+clock's (docs/design.md, "Safety rules"):
+
+* **Engaging is honoured at once, whatever its stamp** (0, an hour ahead,
+  2^63 − 1): it replaces whatever is held.
+* **A release counts only when it arrives after the engage it releases**
+  (this holder's own ordering: arrival order) **and its stamp is within**
+  :data:`MAX_SKEW_NS` **of this holder's clock**. A release stamped far ahead
+  or behind (a careless peer, a replay, a broken clock) is refused, counted
+  and logged, and the e-stop stays engaged; the operator's next release,
+  stamped by a sane clock, works.
+
+So a stamp can neither keep an engage from stopping the robot (the old
+"newest stamp wins" let a release stamped in the future outrank every later
+engage, and 2^63 − 1 disabled the e-stop for good) nor free it. Every holder
+answers queries on the key with the message that set its state, so a
+process that (re)starts while the e-stop is engaged learns it at once; when
+holders disagree, an engaged answer wins (a starting process errs on the
+safe side). Who may publish on the key at all is the router's access-control
+list's business (only the operator: docs/deploy.md).
 """
 
 from __future__ import annotations
 
+import logging
+import threading
+
 from common.bus import Bus, LatestSubscription
+from common.log import RateLimitedLog
 from common.messages import EStop
 
+log = logging.getLogger("reflexnav.estop")
 
-def _newer(old: EStop, new: EStop) -> bool:
-    return new.stamp_ns >= old.stamp_ns
+#: A release stamped further than this from the holder's clock is refused (the skew a sane, NTP-kept clock stays within).
+MAX_SKEW_NS = 5_000_000_000
 
 
 class LatchedEStop:
-    def __init__(self, bus: Bus, *, serve: bool = True) -> None:
-        self.sub: LatestSubscription[EStop] = bus.subscribe_latest(
-            bus.keys.cmd_estop, EStop.decode, newer=_newer, fetch_current=True
-        )
+    """Subscribe to, fetch and serve the latched e-stop state on ``bus``."""
+
+    def __init__(self, bus: Bus, *, serve: bool = True, max_skew_ns: int = MAX_SKEW_NS, fetch_timeout_s: float = 1.0) -> None:
+        self._clock = bus.clock
+        self._max_skew_ns = max_skew_ns
+        self._warn = RateLimitedLog(log)
+        self._lock = threading.Lock()
+        #: Releases refused for a stamp outside the skew bound.
+        self.refused = 0
+        self.sub: LatestSubscription[EStop] = bus.subscribe_latest(bus.keys.cmd_estop, EStop.decode, newer=self._accept)
         if serve:
             bus.serve_latest(bus.keys.cmd_estop, self.sub)
+        bus.spawn(self._fetch(bus, fetch_timeout_s))
+
+    async def _fetch(self, bus: Bus, timeout_s: float) -> None:
+        """What the live holders hold, errring on the safe side.
+
+        Their answers may predate a message that reached this holder since it
+        started, so an answered release never replaces anything held, and an
+        engaged answer wins over any answered release.
+        """
+        answers = []
+        for key, payload in await bus.query_raw(bus.keys.cmd_estop, timeout_s):
+            try:
+                answers.append((key, payload, EStop.decode(payload)))
+            except Exception as exc:  # counted and logged like a bad sample
+                bus._reject(key, exc)
+        held = self.sub.latest() is not None
+        for key, payload, state in sorted(answers, key=lambda a: a[2].engaged):  # releases first
+            if state.engaged or not held:
+                self.sub.offer(key, payload)
+                held = True
+
+    def _accept(self, held: EStop, new: EStop) -> bool:
+        """Whether ``new`` (arriving now, after ``held``) replaces the held state; runs on zenoh's threads."""
+        skew_ns = new.stamp_ns - self._clock.time_ns()
+        if new.engaged:
+            if abs(skew_ns) > self._max_skew_ns:
+                self._warn.warning("engage-skew", "e-stop engaged by a message stamped far from this clock: honoured",
+                                   skew_s=round(skew_ns / 1e9, 1))  # fmt: skip
+            return True
+        if abs(skew_ns) > self._max_skew_ns:
+            with self._lock:
+                self.refused += 1
+                refused = self.refused
+            self._warn.warning(
+                "release-skew", "e-stop release refused: its stamp is too far from this clock",
+                skew_s=round(skew_ns / 1e9, 1), max_skew_s=self._max_skew_ns / 1e9, refused=refused, reason=repr(new.reason),
+            )  # fmt: skip
+            return False
+        return True  # it arrived after whatever is held: by this holder's ordering it is newer
 
     @property
     def state(self) -> EStop | None:

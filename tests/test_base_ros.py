@@ -269,7 +269,8 @@ async def test_estop_on_the_bus_zeroes_at_once_and_holds(side):
     async with running_base(side, cmd_timeout_ms=5000) as (bus, received, _):
         cmd = Velocity(stamp_ns=1, linear_x_mps=0.3, linear_y_mps=0.0, angular_z_radps=0.0)
         await command_until(bus, cmd, lambda: received and twists(side, received)[-1][0] == 0.3, "moving")
-        bus.put(bus.keys.cmd_estop, EStop(stamp_ns=10, engaged=True, reason="test"))
+        now = bus.clock.time_ns
+        bus.put(bus.keys.cmd_estop, EStop(stamp_ns=10, engaged=True, reason="test"))  # any stamp engages
         await wait_for(lambda: twists(side, received)[-1] == (0.0,) * 6, 1.0, "zero after e-stop")
         n = len(received)
         for i in range(10):
@@ -277,11 +278,12 @@ async def test_estop_on_the_bus_zeroes_at_once_and_holds(side):
             await asyncio.sleep(0.02)  # let the 50 Hz loop run between commands
         await wait_for(lambda: len(received) >= n + 5, 2.0, "zeros keep coming while engaged")
         assert all(t == (0.0,) * 6 for t in twists(side, received)[n:])
-        bus.put(bus.keys.cmd_estop, EStop(stamp_ns=5, engaged=False))  # older than the engage: ignored (latched)
+        # A release stamped far from the base's clock (a replay, a broken clock): refused, still latched.
+        bus.put(bus.keys.cmd_estop, EStop(stamp_ns=now() + 60 * 10**9, engaged=False))
         bus.put(bus.keys.cmd_velocity, cmd)
         await asyncio.sleep(0.1)
         assert all(t == (0.0,) * 6 for t in twists(side, received)[n:])
-        bus.put(bus.keys.cmd_estop, EStop(stamp_ns=11, engaged=False))
+        bus.put(bus.keys.cmd_estop, EStop(stamp_ns=now(), engaged=False))  # a sane clock's release
         await command_until(bus, cmd, lambda: twists(side, received)[-1][0] == 0.3, "resumed")
 
 
