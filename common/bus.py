@@ -258,6 +258,37 @@ class Publisher:
         self._undeclare()
 
 
+class TokenSet:
+    """The live liveliness tokens matching a pattern, kept current by the bus (thread-safe).
+
+    ``members`` is the set now; ``version`` grows at every change, so a loop
+    can tell whether anything moved since it last looked.
+    """
+
+    def __init__(self, pattern: str) -> None:
+        self.pattern = pattern
+        self._lock = threading.Lock()
+        self._members: set[str] = set()
+        self.version = 0
+        self._undeclare: Callable[[], None] | None = None
+
+    @property
+    def members(self) -> frozenset[str]:
+        with self._lock:
+            return frozenset(self._members)
+
+    def _change(self, key: str, alive: bool) -> None:
+        with self._lock:
+            before = len(self._members)
+            (self._members.add if alive else self._members.discard)(key)
+            if len(self._members) != before:
+                self.version += 1
+
+    def close(self) -> None:
+        if self._undeclare is not None:
+            self._undeclare()
+
+
 class Bus(ABC):
     """What services use to talk; see the module docstring for the semantics."""
 
@@ -381,6 +412,13 @@ class Bus(ABC):
         """Announce presence on ``key`` until the bus closes."""
         self._closables.append(_Closer(self._declare_token(key)))
 
+    def watch_tokens(self, pattern: str) -> TokenSet:
+        """The live tokens matching ``pattern``, those already there included, kept current until the bus closes."""
+        tokens = TokenSet(pattern)
+        tokens._undeclare = self._watch_tokens(pattern, tokens._change)
+        self._closables.append(tokens)
+        return tokens
+
     # -- backend hooks ------------------------------------------------------------------
     @abstractmethod
     async def _open(self) -> None: ...
@@ -410,8 +448,21 @@ class Bus(ABC):
     def _declare_token(self, key: str) -> Callable[[], None]: ...
 
     @abstractmethod
+    def _watch_tokens(self, pattern: str, on_change: Callable[[str, bool], None]) -> Callable[[], None]:
+        """Call ``on_change(key, alive)`` for the tokens there now and every later appearance or loss."""
+
+    @abstractmethod
     async def alive(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
         """Keys of the liveliness tokens currently matching ``pattern``, sorted."""
+
+    async def flush(self, timeout_s: float = 0.3) -> None:
+        """Return once what was put before has left this process (a last zero before the session closes).
+
+        A query travels behind the puts on the same links, and its final
+        answer comes back only after the router has taken them; bounded by
+        ``timeout_s``.
+        """
+        await self.query_raw(self.keys.key("@flush"), timeout_s)
 
 
 class _Closer:
@@ -608,6 +659,18 @@ class ZenohBus(Bus):
         token = self.session.liveliness().declare_token(key)
         return token.undeclare
 
+    def _watch_tokens(self, pattern: str, on_change: Callable[[str, bool], None]) -> Callable[[], None]:
+        import zenoh
+
+        def callback(sample: Any) -> None:
+            try:
+                on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness callback failed", extra={"fields": {"pattern": pattern}})
+
+        sub = self.session.liveliness().declare_subscriber(pattern, callback, history=True)
+        return sub.undeclare
+
     async def alive(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
         def run() -> list[str]:
             replies = self.session.liveliness().get(pattern, timeout=timeout_s)
@@ -628,6 +691,12 @@ class MemoryNetwork:
         self.subscribers: list[tuple[str, Callable[[str, bytes], None]]] = []
         self.queryables: list[tuple[str, Callable[[], Iterable[tuple[str, bytes]]]]] = []
         self.tokens: collections.Counter[str] = collections.Counter()
+        self.token_watchers: list[tuple[str, Callable[[str, bool], None]]] = []
+
+    def token_changed(self, key: str, alive: bool) -> None:
+        for pattern, on_change in list(self.token_watchers):
+            if key_matches(pattern, key):
+                on_change(key, alive)
 
     def deliver(self, key: str, payload: bytes) -> None:
         for pattern, callback in list(self.subscribers):
@@ -681,6 +750,8 @@ class MemoryBus(Bus):
 
     def _declare_token(self, key: str) -> Callable[[], None]:
         self.network.tokens[key] += 1
+        if self.network.tokens[key] == 1:
+            self.network.token_changed(key, True)
         done = False
 
         def undeclare() -> None:
@@ -690,8 +761,17 @@ class MemoryBus(Bus):
                 self.network.tokens[key] -= 1
                 if self.network.tokens[key] <= 0:
                     del self.network.tokens[key]
+                    self.network.token_changed(key, False)
 
         return undeclare
+
+    def _watch_tokens(self, pattern: str, on_change: Callable[[str, bool], None]) -> Callable[[], None]:
+        for key in list(self.network.tokens):
+            if key_matches(pattern, key):
+                on_change(key, True)
+        entry = (pattern, on_change)
+        self.network.token_watchers.append(entry)
+        return self._remove(self.network.token_watchers, entry)
 
     async def alive(self, pattern: str, timeout_s: float = 1.0) -> list[str]:
         await asyncio.sleep(0)

@@ -155,6 +155,7 @@ async def status(args: argparse.Namespace) -> int:
         # A raw wildcard subscription: status reads every key without decoding whole messages.
         undeclare = bus.tap(bus.keys.key("**"), on_sample)
         tokens = await bus.alive(bus.keys.health_all, timeout_s=1.0)
+        counters = {key: peek_header(payload) or {} for key, payload in await bus.query_raw(bus.keys.stats_all, 1.0)}
         t0 = time.monotonic()
         await asyncio.sleep(args.duration_s)
         elapsed = time.monotonic() - t0
@@ -162,9 +163,17 @@ async def status(args: argparse.Namespace) -> int:
     now = time.time_ns()
     print(f"bus: {where}  namespace: {bus.keys.namespace or '-'}")
     print(f"\nservices ({len(tokens)} live):")
+    print(f"  {'service':<10} {'instance':<28} dropped")
     for token in tokens:
         *_, service, instance = token.split("/")
-        print(f"  {service:<10} {instance}")
+        dropped = next((c.get("dropped") for k, c in counters.items() if k.endswith(f"/{service}/{instance}")), None)
+        if isinstance(dropped, dict):
+            total = sum(v for v in dropped.values() if isinstance(v, int))
+            where = ", ".join(f"{k} {v}" for k, v in sorted(dropped.items())[:4])
+            text = f"{total}" + (f" ({where})" if where else "")
+        else:
+            text = "-"
+        print(f"  {service:<10} {instance:<28} {text}")
     print(f"\nkeys over {elapsed:.1f} s:")
     print(f"  {'key':<28} {'rate_hz':>8} {'age_ms':>9} {'kB/msg':>8}")
     for key in sorted(stats):
@@ -173,7 +182,20 @@ async def status(args: argparse.Namespace) -> int:
         print(f"  {key:<28} {count / elapsed:8.1f} {age} {nbytes / count / 1e3:8.1f}")
     if not stats:
         print("  (nothing published)")
+    live = {token.split("/")[-2] for token in tokens}
+    missing = [name for name in args.require if name not in live]
+    if missing:
+        print(f"reflexnav status: not live: {', '.join(missing)}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _service_names(raw: str) -> list[str]:
+    names = [n.strip() for n in raw.split(",") if n.strip()]
+    for name in names:
+        if not name.replace("_", "").replace("-", "").isalnum():
+            raise argparse.ArgumentTypeError(f"{name!r} is not a service name")
+    return names
 
 
 # -- up -----------------------------------------------------------------------------------
@@ -182,14 +204,36 @@ async def run_up(args: argparse.Namespace) -> int:
 
 
 def _prepare_up(args: argparse.Namespace) -> None:
-    """Validate ``up``/``router`` flags while parsing (one line, exit 2): services, --args, the bus."""
-    listen = args.listen[-1] if args.listen else DEFAULT_LISTEN
+    """Validate ``up``/``router`` flags while parsing (one line, exit 2): services, --args, the bus.
+
+    The router listens on ``--listen``, else on the config file's first listen
+    endpoint, else on the default loopback one.
+    """
+    listen = args.listen[-1] if args.listen else _file_listen(args.zenoh_config) or DEFAULT_LISTEN
     services = tuple(s.strip() for s in args.services.split(",") if s.strip())
     args.plan = LaunchPlan(
-        listen=listen, services=services, namespace=args.namespace or "", extra_args=parse_extra_args(args.args)
-    )
+        listen=listen, services=services, namespace=args.namespace or "", extra_args=parse_extra_args(args.args),
+        child_zenoh_config=getattr(args, "child_zenoh_config", "") or "",
+    )  # fmt: skip
     args.router_options = router_options(args.plan, bus_options_from_args(args, defaults=router_options(args.plan)))
     args.router_config = zenoh_config(args.router_options)
+
+
+def _file_listen(config_file: str | None) -> str | None:
+    """The first listen endpoint of a zenoh config file, if it names one."""
+    import json
+
+    if not config_file:
+        return None
+    import zenoh
+
+    try:
+        endpoints = json.loads(zenoh.Config.from_file(config_file).get_json("listen/endpoints"))
+    except Exception:  # a broken file is reported where the config is built
+        return None
+    if isinstance(endpoints, dict):  # per-mode endpoints: {router: [...], peer: [...]}
+        endpoints = endpoints.get("router", [])
+    return endpoints[0] if isinstance(endpoints, list) and endpoints and isinstance(endpoints[0], str) else None
 
 
 def _positive_seconds(raw: str) -> float:
@@ -221,6 +265,11 @@ def build_parser(commands: dict[str, Command] | None = None) -> argparse.Argumen
                 metavar="SERVICE=ARGS",
                 help="extra arguments for one service, e.g. --args camera='--max-rate-hz 5' (repeatable)",
             )
+            p.add_argument(
+                "--child-zenoh-config", default="", metavar="PATTERN",
+                help="each service's zenoh config file, {service} replaced by its name, "
+                "e.g. deploy/zenoh/robot-{service}.json5 (a secured robot, docs/deploy.md)",
+            )
         else:
             p.set_defaults(services="", args=[])
         add_bus_arguments(p, mode=False, connect=False)
@@ -243,6 +292,10 @@ def build_parser(commands: dict[str, Command] | None = None) -> argparse.Argumen
 
     p = sub.add_parser("status", help="list live services and the rate and age of every key")
     p.add_argument("--duration-s", type=_positive_seconds, default=2.0, help="how long to listen")
+    p.add_argument(
+        "--require", type=_service_names, default=[], metavar="SERVICE[,SERVICE]",
+        help="exit 1 unless these services are live (a container healthcheck: --require fusion --duration-s 0.1)",
+    )
     add_bus_arguments(p)
     p.set_defaults(run=status)
 

@@ -3,8 +3,11 @@
 Every key lives under an optional namespace prefix ``<ns>/`` (one robot = one
 namespace). With the default empty namespace the keys are exactly the ones in
 the design: ``frames/equirect``, ``scores/clip``, ``cmd/velocity``, ...
-A namespace of ``*`` addresses every robot at once (a scorer serving a fleet
-subscribes to ``*/frames/equirect`` and answers under each robot's prefix).
+A namespace of ``*`` addresses every robot at once, whatever its namespace's
+depth (a scorer serving a fleet subscribes to ``**/frames/equirect``, which
+matches ``frames/equirect``, ``robot1/frames/equirect`` and
+``fleet/robot1/frames/equirect``, and answers under each robot's prefix); its
+own liveliness token belongs to no robot (``health/<service>/<id>``).
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ CMD_ESTOP = "cmd/estop"
 SENSORS_SCAN = "sensors/scan"
 STATE_ODOM = "state/odom"
 HEALTH = "health"
+#: Queryables answering each running service's counters (dropped payloads per key): ``stats/<service>/<id>``.
+STATS = "stats"
 
 #: Every data key of the design (health tokens excluded), in a stable order.
 ALL_KEYS: tuple[str, ...] = (
@@ -66,8 +71,15 @@ class Keys:
     def __post_init__(self) -> None:
         object.__setattr__(self, "namespace", validate_namespace(self.namespace))
 
+    @property
+    def wildcard(self) -> bool:
+        """Whether this addresses every robot (the namespace ``*``)."""
+        return self.namespace == "*"
+
     def key(self, name: str) -> str:
-        """``name`` under this namespace (``name`` itself when it is empty)."""
+        """``name`` under this namespace (``name`` itself when it is empty; any depth for ``*``)."""
+        if self.wildcard:
+            return name if name.startswith("**") else f"**/{name}"
         return f"{self.namespace}/{name}" if self.namespace else name
 
     def namespace_of(self, key: str, name: str) -> str:
@@ -128,11 +140,31 @@ class Keys:
         for part, what in ((service, "service"), (instance, "instance id")):
             if not _CHUNK.match(part):
                 raise ValueError(f"health token: {what} {part!r} must be letters, digits, '_', '.', '-'")
-        return self.key(f"{HEALTH}/{service}/{instance}")
+        return self._health(f"{service}/{instance}")
+
+    def replicas(self, service: str) -> str:
+        """The tokens of every running instance of ``service`` under this namespace (its replicas)."""
+        if not _CHUNK.match(service):
+            raise ValueError(f"health token: service {service!r} must be letters, digits, '_', '.', '-'")
+        return self._health(f"{service}/*")
+
+    def _health(self, rest: str) -> str:
+        # A fleet-wide process (namespace '*') belongs to no robot: its token carries no namespace.
+        return f"{HEALTH}/{rest}" if self.wildcard else self.key(f"{HEALTH}/{rest}")
 
     @property
     def health_all(self) -> str:
         return self.key(f"{HEALTH}/**")
+
+    def stats(self, service: str, instance: str) -> str:
+        """Where one running service instance answers with its counters (like its health token)."""
+        self.health(service, instance)  # the same rules for the parts
+        rest = f"{STATS}/{service}/{instance}"
+        return rest if self.wildcard else self.key(rest)
+
+    @property
+    def stats_all(self) -> str:
+        return self.key(f"{STATS}/**")
 
 
 def key_matches(pattern: str, key: str) -> bool:
@@ -156,3 +188,9 @@ def _match(pat: list[str], key: list[str]) -> bool:
     if head == "*" or head == key[0]:
         return _match(rest, key[1:])
     return False
+
+
+#: The simulator's ground truth (services/sim): the robot's pose and what each frame shows, stamped with
+#: the frame's seq (SimTruth). Not a key of the robot: only the simulator publishes it, and only the
+#: simulation stand-ins, the evaluation and the demo read it.
+SIM_TRUTH = "sim/truth"

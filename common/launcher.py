@@ -36,6 +36,8 @@ from common.zconfig import DEFAULT_ENDPOINT, BusConfigError, BusOptions, check_e
 log = logging.getLogger("launcher")
 
 SERVICES = ("camera", "clip", "detic", "fusion", "base")
+#: Services ``--services`` may name: the default set and the simulator (``reflexnav demo`` starts it in the camera's place).
+KNOWN_SERVICES = SERVICES + ("sim",)
 DEFAULT_LISTEN = DEFAULT_ENDPOINT
 #: Bytes of a child's output relayed at a time; a longer line is relayed in pieces, never lost.
 PUMP_CHUNK = 64 * 1024
@@ -51,15 +53,22 @@ class LaunchPlan:
     #: Extra command-line arguments per service name.
     extra_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
     stop_timeout_s: float = 4.0
+    #: Each child's zenoh config file, ``{service}`` replaced by its name ("" = none: the bus flags only).
+    child_zenoh_config: str = ""
 
     def __post_init__(self) -> None:
-        unknown = [s for s in self.services if s not in SERVICES]
+        unknown = [s for s in self.services if s not in KNOWN_SERVICES]
         if unknown:
-            raise BusConfigError(f"--services: unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
-        unknown = [s for s in self.extra_args if s not in SERVICES]
+            raise BusConfigError(f"--services: unknown service(s) {', '.join(unknown)}; known: {', '.join(KNOWN_SERVICES)}")
+        unknown = [s for s in self.extra_args if s not in KNOWN_SERVICES]
         if unknown:
-            raise BusConfigError(f"--args: unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
+            raise BusConfigError(f"--args: unknown service(s) {', '.join(unknown)}; known: {', '.join(KNOWN_SERVICES)}")
         check_endpoint(self.listen, "--listen")
+        if self.child_zenoh_config:
+            for name in self.services:
+                path = self.child_zenoh_config.replace("{service}", name)
+                if not os.path.isfile(path):
+                    raise BusConfigError(f"--child-zenoh-config: no such file for {name}: {path}")
 
     @property
     def child_endpoint(self) -> str:
@@ -72,6 +81,8 @@ class LaunchPlan:
 
     def command(self, name: str) -> list[str]:
         cmd = [sys.executable, "-m", f"services.{name}", "--zenoh-mode", "client", "--connect", self.child_endpoint]
+        if self.child_zenoh_config:
+            cmd += ["--zenoh-config", self.child_zenoh_config.replace("{service}", name)]
         if self.namespace:
             cmd += ["--namespace", self.namespace]
         return cmd + list(self.extra_args.get(name, ()))
@@ -136,7 +147,9 @@ class Launcher:
         self._pumps: list[asyncio.Task[None]] = []
 
     async def _spawn(self, name: str) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # The router's own config and endpoints are not the children's: each child joins as a client.
+        env = {k: v for k, v in os.environ.items() if k not in ("REFLEXNAV_ZENOH_CONFIG", "REFLEXNAV_LISTEN")}
+        env["PYTHONUNBUFFERED"] = "1"
         proc = await asyncio.create_subprocess_exec(
             *self.plan.command(name),
             stdin=asyncio.subprocess.DEVNULL,

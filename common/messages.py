@@ -620,3 +620,92 @@ MESSAGE_FOR_KEY: dict[str, type[Message]] = {
     _keys.SENSORS_SCAN: Scan,
     _keys.STATE_ODOM: Odom,
 }
+
+
+# -- the simulator's ground truth (services/sim) ---------------------------------------------------
+
+MAX_SIM_RUNS = 4096
+
+
+def _runs_check(name: str, x: Any) -> tuple[tuple[int, int, int], ...]:
+    """Column runs ``(index, start, stop)``: start in [0, MAX_SIDE_PX), start < stop <= start + MAX_SIDE_PX."""
+    if isinstance(x, np.ndarray):
+        x = x.tolist()
+    x = _seq(name, x, MAX_SIM_RUNS)
+    out = []
+    for i, run in enumerate(x):
+        run = _seq(f"{name}[{i}]", run, 3)
+        if len(run) != 3:
+            raise _fail(f"{name}[{i}]", f"a run is 3 integers (index, start, stop), got {len(run)}")
+        index, start, stop = (_int_check(0, 2 * MAX_SIDE_PX)(f"{name}[{i}]", v) for v in run)
+        if not (start < MAX_SIDE_PX and start < stop <= start + MAX_SIDE_PX):
+            raise _fail(f"{name}[{i}]", f"columns ({start}, {stop}) are not a run")
+        out.append((index, start, stop))
+    return tuple(out)
+
+
+def _ints_check(max_len: int, lo: int, hi: int) -> Check:
+    def check(name: str, x: Any) -> tuple[int, ...]:
+        x = _seq(name, x, max_len)
+        item = _int_check(lo, hi)
+        return tuple(item(f"{name}[{i}]", v) for i, v in enumerate(x))
+
+    return check
+
+
+@dataclass(frozen=True)
+class SimTruth(Message):
+    """The simulator's ground truth at one camera frame (``sim/truth``), never a robot's data.
+
+    ``frame_seq`` and ``frame_stamp_ns`` are those of the ``frames/equirect``
+    frame it describes. The robot: world pose, its actual speeds, path
+    length and simulated time so far, and the first collision. The frame:
+    every visible object (vocabulary ``labels``, its index in the scene's
+    objects ``object_ids``, the scene's ``scene_labels``, a covering box in band pixels with ``x1 > width`` across
+    the seam, ``pixels`` visible, nearest ``distances_m``), largest first;
+    ``object_spans`` are its visible column runs ``(object, start, stop)``
+    and ``region_runs`` the columns whose floor shows a region
+    ``(index into regions, start, stop)`` (``stop > width`` wraps the seam).
+    """
+
+    frame_seq: int = _field(SEQ)
+    frame_stamp_ns: int = _field(STAMP)
+    time_s: float = _field(_float_check(0.0, 1e9))
+    x_m: float = _field(_float_check())
+    y_m: float = _field(_float_check())
+    yaw_rad: float = _field(_float_check(-2 * math.pi, 2 * math.pi))
+    linear_mps: float = _field(_float_check(-100.0, 100.0))
+    angular_radps: float = _field(_float_check(-100.0, 100.0))
+    path_m: float = _field(_float_check(0.0, 1e9))
+    collided: bool = _field(_bool_check)
+    width: int = _field(_int_check(1, MAX_SIDE_PX))
+    height: int = _field(_int_check(1, MAX_SIDE_PX))
+    #: What the robot touched first ("" when nothing).
+    collision: str = _field(_str_check(MAX_LABEL_CHARS), "")
+    labels: tuple[str, ...] = _field(_strs_check(MAX_DETECTIONS, MAX_LABEL_CHARS), ())
+    #: Each visible object's index in the scene's object list (stable from frame to frame).
+    object_ids: tuple[int, ...] = _field(_ints_check(MAX_DETECTIONS, 0, MAX_DETECTIONS), ())
+    scene_labels: tuple[str, ...] = _field(_strs_check(MAX_DETECTIONS, MAX_LABEL_CHARS), ())
+    boxes_xyxy: tuple[tuple[float, float, float, float], ...] = _field(_boxes_check, ())
+    pixels: tuple[float, ...] = _field(_floats_check(MAX_DETECTIONS, 0.0, float(MAX_PIXELS)), ())
+    distances_m: tuple[float, ...] = _field(_floats_check(MAX_DETECTIONS, 0.0, 1e6), ())
+    object_spans: tuple[tuple[int, int, int], ...] = _field(_runs_check, ())
+    regions: tuple[str, ...] = _field(_strs_check(MAX_SIM_RUNS, MAX_LABEL_CHARS), ())
+    region_runs: tuple[tuple[int, int, int], ...] = _field(_runs_check, ())
+    #: The region the robot stands in ("" when none).
+    robot_region: str = _field(_str_check(MAX_LABEL_CHARS), "")
+
+    def _check(self) -> None:
+        n = len(self.labels)
+        for name in ("object_ids", "scene_labels", "boxes_xyxy", "pixels", "distances_m"):
+            if len(getattr(self, name)) != n:
+                raise MessageError(f"{name}: {len(getattr(self, name))} values for {n} labels")
+        for name, count in (("object_spans", n), ("region_runs", len(self.regions))):
+            for i, (index, start, stop) in enumerate(getattr(self, name)):
+                if index >= count:
+                    raise MessageError(f"{name}[{i}]: index {index}, only {count} to refer to")
+                if start >= self.width or stop > start + self.width:
+                    raise MessageError(f"{name}[{i}]: columns ({start}, {stop}) outside a band {self.width} wide")
+
+
+MESSAGE_FOR_KEY[_keys.SIM_TRUTH] = SimTruth

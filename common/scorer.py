@@ -29,6 +29,8 @@ The model work is a :class:`SectorModel`; this loop owns everything else:
 from __future__ import annotations
 
 import asyncio
+import contextvars
+import hashlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -103,6 +105,22 @@ class ScorerStats:
 
 Work = tuple[Received[Frame], str, Instruction]
 
+#: The frames of the model call in progress, as ``(band, received frame)`` pairs: the loop sets it around
+#: every ``prepare``/``score`` call (asyncio.to_thread carries it into the worker thread), so a model, or a
+#: part of one such as a detector, that needs more than pixels (the simulator's stand-ins look the frame's
+#: ground truth up by its key and seq) finds the frame a band came from with :func:`frame_of`.
+SCORING_FRAMES: contextvars.ContextVar[tuple[tuple[np.ndarray, Received[Frame]], ...]] = contextvars.ContextVar(
+    "scoring_frames", default=()
+)
+
+
+def frame_of(band: np.ndarray) -> Received[Frame] | None:
+    """The frame ``band`` (the very array handed to the model) was decoded from, in the current model call."""
+    for image, got in SCORING_FRAMES.get():
+        if image is band:
+            return got
+    return None
+
 
 async def run_scorer(
     bus: Bus,
@@ -114,6 +132,7 @@ async def run_scorer(
     detections_key: str | None = None,
     log: logging.Logger,
     stats: ScorerStats | None = None,
+    service: str | None = None,
 ) -> None:
     """Score the newest frame(s) at up to ``max_rate_hz`` until cancelled.
 
@@ -124,17 +143,75 @@ async def run_scorer(
     turn within the same round (newest instruction first), so none starves.
     A model call that raises is logged (rate-limited) and counted in
     ``stats.failed``; the loop goes on with the next frame.
+
+    With ``service`` (the scorer's name, ``clip``/``detic``), replicas of it
+    split the robots between them: see :class:`ReplicaShare`.
     """
     loop = _Scorer(bus, model, scores_key, detections_key, n_split, log, stats if stats is not None else ScorerStats())
+    share = ReplicaShare(bus, service, log) if service else None
     frames = bus.subscribe_latest(bus.keys.frames_equirect, Frame.decode)
     cap = RateCap(max_rate_hz, bus.clock)
+    def ours(batch: dict[str, Received[Frame]]) -> dict[str, Received[Frame]]:
+        if share is None:
+            return batch
+        return {k: got for k, got in batch.items() if share.mine(bus.keys.namespace_of(k, FRAMES_EQUIRECT))}
+
     while True:
         first = await frames.next()  # wait for something new (this marks it seen) ...
+        pending = ours({first.key: first, **{got.key: got for got in frames.take_unseen()}})
+        if not pending:
+            continue  # only another replica's robots
         await cap.wait()
-        # ... then take the newest frame of every robot, the first one's included
-        batch = {first.key: first}
-        batch.update((got.key, got) for got in frames.take_unseen())
-        await loop.score_round(list(batch.values()))
+        # ... then, once the rate cap allows, the newest frame of every robot of ours (a newer one that
+        # came during the wait replaces the one that woke us)
+        pending.update(ours({got.key: got for got in frames.take_unseen()}))
+        await loop.score_round(list(pending.values()))
+
+
+class ReplicaShare:
+    """Which robots this replica of a scorer serves: rendezvous hashing over the live replicas.
+
+    Every replica of a service declares its liveliness token
+    (``health/<service>/<host>-<pid>``, common.service); each one watches the
+    tokens of its service and takes a robot namespace when its own token has
+    the highest ``blake2b(namespace, token)`` among the live ones. So N
+    replicas split the robots without talking to each other and without
+    double work, one robot goes to one replica (the others stand by), and
+    when a replica's session ends (a crash, a kill, a partition past zenoh's
+    lease) its token vanishes and its robots move to the others at the next
+    frame, while the other robots stay where they are.
+    """
+
+    def __init__(self, bus: Bus, service: str, log: logging.Logger) -> None:
+        from common.service import instance_id
+
+        self.me = bus.keys.health(service, instance_id())
+        self.tokens = bus.watch_tokens(bus.keys.replicas(service))
+        self._log = log
+        self._seen_version = -1
+        self._owner: dict[str, bool] = {}
+
+    @staticmethod
+    def _rank(namespace: str, token: str) -> bytes:
+        return hashlib.blake2b(f"{namespace}\x00{token}".encode(), digest_size=8).digest()
+
+    def owner(self, namespace: str) -> str:
+        """The replica (its token key) that serves ``namespace`` now."""
+        members = self.tokens.members | {self.me}  # ours counts even before its own declaration is seen
+        return max(members, key=lambda token: self._rank(namespace, token))
+
+    def mine(self, namespace: str) -> bool:
+        if self.tokens.version != self._seen_version:
+            self._seen_version = self.tokens.version
+            self._owner.clear()
+            self._log.info("replicas changed", extra={"fields": {"replicas": len(self.tokens.members | {self.me})}})
+        mine = self._owner.get(namespace)
+        if mine is None:
+            mine = self._owner[namespace] = self.owner(namespace) == self.me
+            self._log.info(
+                "robot assigned", extra={"fields": {"robot": namespace or "-", "to": "this replica" if mine else "another replica"}}
+            )
+        return mine
 
 
 class _Scorer:
@@ -188,6 +265,7 @@ class _Scorer:
         work, images = await asyncio.to_thread(_decode, work, self.n_split, warn, stats)
         if not work:
             return
+        frames = SCORING_FRAMES.set(tuple((image, got) for image, (got, _, _) in zip(images, work)))
         try:
             if self.prepared != text:
                 self.prepared = None  # a failed prepare must not leave a wrong embedding marked current
@@ -198,6 +276,8 @@ class _Scorer:
             stats.failed += len(work)
             warn.warning("model", "model call failed, frames not scored", error=f"{type(exc).__name__}: {exc}"[:300])
             return
+        finally:
+            SCORING_FRAMES.reset(frames)
         compute_ms = (time.perf_counter() - t0) * 1e3
         stats.scored += len(work)
         stats.compute_ms.append(compute_ms)

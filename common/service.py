@@ -28,6 +28,8 @@ import sys
 import threading
 from typing import Any, Awaitable, Callable, Sequence
 
+import msgpack
+
 from common.bus import Bus, ZenohBus
 from common.cliparse import Parser, usage_error
 from common.keys import Keys
@@ -124,6 +126,8 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
     try:
         async with bus:
             bus.declare_token(keys.health(name, instance_id()))
+            stats_key = keys.stats(name, instance_id())
+            bus.serve(stats_key, lambda: [(stats_key, msgpack.packb({"dropped": dict(bus.dropped)}))])
             slog.info("started", extra={"fields": {"mode": bus_options.mode, "bus": where, "ns": keys.namespace or "-"}})
             await main(settings, bus)
             slog.info("finished")
@@ -139,5 +143,15 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
 
 
 def service_main(name: str, settings_cls: type[Settings], main: Main, doc: str | None) -> None:
-    """What a service's ``__main__.py`` calls."""
-    sys.exit(run_service(name, settings_cls, main, description=doc))
+    """What a service's ``__main__.py`` calls.
+
+    Once the service has stopped (its bus closed, the robot told zero), the
+    process exits at once: a model call still running in a worker thread
+    (a Detic band takes seconds on a CPU) would otherwise hold the exit until
+    it ends, as Python joins those threads at shutdown.
+    """
+    status = run_service(name, settings_cls, main, description=doc)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

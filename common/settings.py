@@ -41,9 +41,15 @@ def setting(
     min: float | None = None,
     max: float | None = None,
     choices: tuple[Any, ...] | None = None,
+    words: Mapping[str, Any] | None = None,
 ) -> Any:
-    """A settings field: default, help text and accepted values."""
-    meta = {"help": help, "min": min, "max": max, "choices": choices}
+    """A settings field: default, help text and accepted values.
+
+    ``words`` names special values a flag or variable may spell as a word,
+    e.g. ``{"auto": 0}`` lets ``--n-split auto`` mean 0 (the field's own
+    rules, such as ``min``, then exempt those values).
+    """
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "words": dict(words or {})}
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -98,6 +104,8 @@ class Settings:
             if kind is float and not math.isfinite(value):
                 raise SettingsError(f"{f.name}: must be finite, got {value}")
             lo, hi, choices = f.metadata.get("min"), f.metadata.get("max"), f.metadata.get("choices")
+            if value in (f.metadata.get("words") or {}).values():
+                continue  # a named special value (auto, ...): the field's check() gives it its meaning
             if lo is not None and value < lo:
                 raise SettingsError(f"{f.name}: {value} is below the minimum {lo} (accepted: {_range(lo, hi)})")
             if hi is not None and value > hi:
@@ -150,9 +158,13 @@ class Settings:
             else:
                 choices = f.metadata.get("choices")
                 metavar = "{" + ",".join(map(str, choices)) + "}" if choices else f.name.upper()
+                words = f.metadata.get("words") or {}
+                if words:
+                    metavar = "{" + ",".join([kind.__name__.upper(), *words]) + "}"
                 group.add_argument(
-                    flag, dest=dest, type=_flag_parser(kind, flag, choices), default=None, metavar=metavar, help=help_text
-                )
+                    flag, dest=dest, type=_flag_parser(kind, flag, choices, words), default=None, metavar=metavar,
+                    help=help_text,
+                )  # fmt: skip
             if "registry" in f.metadata:
                 backends.append(f)
         for f in backends:
@@ -207,7 +219,7 @@ class Settings:
                 var = env_prefix + f.name.upper()
                 raw = env.get(var)
                 if raw is not None:
-                    value = _parse_env(hints[f.name], var, raw, f.metadata.get("choices"))
+                    value = _parse_env(hints[f.name], var, raw, f.metadata.get("choices"), f.metadata.get("words"))
             if value is not None:
                 values[f.name] = value
         return values
@@ -291,10 +303,15 @@ def _converter(kind: Any) -> Callable[[str], Any]:
     raise TypeError(f"unsupported settings type {kind}")
 
 
-def _flag_parser(kind: Any, flag: str, choices: tuple[Any, ...] | None) -> Callable[[str], Any]:
+def _flag_parser(
+    kind: Any, flag: str, choices: tuple[Any, ...] | None, words: Mapping[str, Any] | None = None
+) -> Callable[[str], Any]:
     convert = _converter(kind)
+    words = dict(words or {})
 
     def parse(raw: str) -> Any:
+        if raw.strip().lower() in words:
+            return words[raw.strip().lower()]
         try:
             value = convert(raw)
         except ValueError:
@@ -307,11 +324,16 @@ def _flag_parser(kind: Any, flag: str, choices: tuple[Any, ...] | None) -> Calla
     return parse
 
 
-def _parse_env(kind: Any, var: str, raw: str, choices: tuple[Any, ...] | None) -> Any:
+def _parse_env(
+    kind: Any, var: str, raw: str, choices: tuple[Any, ...] | None, words: Mapping[str, Any] | None = None
+) -> Any:
+    if raw.strip().lower() in (words or {}):
+        return (words or {})[raw.strip().lower()]
     try:
         value = _converter(kind)(raw)
     except ValueError:
-        raise SettingsError(f"environment variable {var}={raw!r}: expected {_describe_kind(kind, choices)}") from None
+        what = _describe_kind(kind, choices) + (f" or {', '.join(words)}" if words else "")
+        raise SettingsError(f"environment variable {var}={raw!r}: expected {what}") from None
     if choices is not None and value not in choices:
         raise SettingsError(f"environment variable {var}={raw!r}: expected {_describe_kind(kind, choices)}")
     return value

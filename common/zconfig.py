@@ -29,6 +29,14 @@ from common.keys import validate_namespace
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
+#: The largest message a session accepts unless its config file or --cfg says otherwise: a 3000x1500 raw
+#: fisheye frame (13.5 MB) passes, a 200 MB flood does not (zenoh's own default is 1 GiB).
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+_ZENOH_DEFAULT_MAX_MESSAGE = 1 << 30
+#: How a session retries its connect endpoints (a client's router gone, then back), unless its config says:
+#: every 0.25 s, then every 0.5 s, so services are back within 1 s of the router's return (zenoh's own
+#: default backs off to several seconds: measured 4.2 s).
+CONNECT_RETRY = "{period_init_ms: 250, period_max_ms: 500, period_increase_factor: 2}"
 #: Zenoh's own log filter when RUST_LOG is unset: its errors only (a service waiting for its router
 #: would otherwise print zenoh's warning at every retry). RUST_LOG=warn shows why a TLS session was refused.
 ZENOH_LOG_DEFAULT = "error"
@@ -69,7 +77,10 @@ class BusOptions:
 
     def describe(self) -> str:
         """Where this process meets the bus, for logs and messages."""
-        return ", ".join(self.connect + self.listen) or "scouting"
+        where = ", ".join(self.connect + self.listen)
+        if self.config_file:
+            where = f"{where} ({self.config_file})" if where else f"the endpoints of {self.config_file}"
+        return where or "scouting"
 
 
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")
@@ -154,9 +165,11 @@ def bus_options_from_args(
         shm = raw in ("1", "true", "yes", "on")
     if config_file is not None and not Path(config_file).expanduser().is_file():
         raise BusConfigError(f"--zenoh-config {config_file}: no such file")
+    if connect is None:  # a config file's own endpoints stand unless a flag or variable names others
+        connect = () if config_file else defaults.connect
     return BusOptions(
         mode=mode,
-        connect=defaults.connect if connect is None else connect,
+        connect=connect,
         listen=defaults.listen if listen is None else listen,
         multicast_scouting=defaults.multicast_scouting if args.multicast_scouting is None else args.multicast_scouting,
         config_file=config_file,
@@ -204,6 +217,10 @@ def zenoh_config(opts: BusOptions) -> Any:
     insert("--multicast-scouting", "scouting/multicast/enabled", json.dumps(opts.multicast_scouting))
     if not opts.shm:  # the network only: nor zenoh's own copy of large messages into shared memory
         insert("--no-shm", "transport/shared_memory/enabled", "false")
+    if json.loads(conf.get_json("connect/retry")) is None:
+        insert("--zenoh-config", "connect/retry", CONNECT_RETRY)
+    if json.loads(conf.get_json("transport/link/rx/max_message_size")) == _ZENOH_DEFAULT_MAX_MESSAGE:
+        insert("--zenoh-config", "transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     for item in opts.cfg:
         key, value = item.split(":", 1)
         insert(f"--cfg {item!r}", key.strip(), value.strip())

@@ -108,6 +108,21 @@ async def test_liveliness_tokens_appear_and_vanish(bus_pair):
     await wait_for_async(lambda: b.alive("health/**"), [], 10.0)
 
 
+async def test_watched_tokens_follow_appearances_and_losses(bus_pair):
+    a, b = bus_pair
+    a.declare_token(a.keys.health("clip", "r1"))
+    await wait_for_async(lambda: b.alive("health/**"), ["health/clip/r1"], 10.0)
+    watched = b.watch_tokens(b.keys.replicas("clip"))  # r1 is there already: history
+    await wait_for(lambda: watched.members == {"health/clip/r1"}, 10.0, "r1 seen")
+    v = watched.version
+    a.declare_token(a.keys.health("clip", "r2"))
+    a.declare_token(a.keys.health("detic", "d1"))  # another service: not a replica
+    await wait_for(lambda: watched.members == {"health/clip/r1", "health/clip/r2"}, 10.0, "r2 seen")
+    assert watched.version > v
+    await a.close()
+    await wait_for(lambda: watched.members == frozenset(), 10.0, "both gone with their session")
+
+
 async def wait_for_async(query, expected, timeout):
     deadline = asyncio.get_running_loop().time() + timeout
     while True:

@@ -23,8 +23,13 @@ def test_keys_default_namespace_is_exactly_the_design():
     )
     assert k.health("clip", "gpu-1") == "health/clip/gpu-1"
     assert Keys("/fetch1/").cmd_velocity == "fetch1/cmd/velocity"
-    assert Keys("*").frames_equirect == "*/frames/equirect"
-    assert Keys("*").namespace_of("fetch1/frames/equirect", "frames/equirect") == "fetch1"
+    fleet = Keys("*")
+    assert fleet.frames_equirect == "**/frames/equirect"  # robots of any namespace depth, and none
+    assert fleet.namespace_of("fetch1/frames/equirect", "frames/equirect") == "fetch1"
+    assert fleet.namespace_of("lab/fetch1/frames/equirect", "frames/equirect") == "lab/fetch1"
+    assert fleet.namespace_of("frames/equirect", "frames/equirect") == ""
+    assert fleet.health("clip", "gpu-1") == "health/clip/gpu-1"  # a fleet scorer belongs to no robot
+    assert fleet.replicas("clip") == "health/clip/*" and Keys("fetch1").replicas("clip") == "fetch1/health/clip/*"
     with pytest.raises(ValueError, match="chunk"):
         Keys("bad ns")
     with pytest.raises(ValueError):
@@ -176,3 +181,20 @@ async def test_rate_cap_sleeps_out_the_period_and_never_waits_when_late():
         clock.advance(work_s)
     # 0.1 s apart while early; after the 0.25 s pass the next one starts at once
     assert starts == pytest.approx([0.0, 0.1, 0.2, 0.45])
+
+
+@dataclass(frozen=True)
+class Worded(Settings):
+    n_split: int = setting(8, "sectors, or auto", min=1, max=64, words={"auto": 0})
+
+
+def test_a_setting_may_spell_a_special_value_as_a_word():
+    p = argparse.ArgumentParser()
+    Worded.add_arguments(p)
+    assert Worded.from_args(p.parse_args(["--n-split", "auto"]), env={}).n_split == 0
+    assert Worded.from_args(p.parse_args([]), env={"RX_N_SPLIT": "AUTO"}, env_prefix="RX_").n_split == 0
+    assert Worded.from_args(p.parse_args(["--n-split", "16"]), env={}).n_split == 16
+    with pytest.raises(SettingsError, match="below the minimum"):
+        Worded(n_split=-1)
+    with pytest.raises(SettingsError, match="an integer or auto"):
+        Worded.from_args(p.parse_args([]), env={"RX_N_SPLIT": "many"}, env_prefix="RX_")

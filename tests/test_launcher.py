@@ -163,3 +163,8 @@ async def test_garbage_on_every_key_never_kills_a_service(system):
         got = await velocities.next(timeout=5.0)
         assert got.msg.is_zero
     assert len(processes_with(f"--connect {endpoint(port)}")) == len(SERVICES)
+    # ... and reflexnav status shows what each service dropped.
+    status = subprocess.run(reflexnav("status", "--connect", endpoint(port), "--duration-s", "0.5"),
+                            capture_output=True, text=True, timeout=30)  # fmt: skip
+    fusion = next(line for line in status.stdout.splitlines() if line.strip().startswith("fusion "))
+    assert int(fusion.split()[2]) > 0 and "cmd/estop" in fusion, status.stdout

@@ -198,4 +198,5 @@ async def main(settings: Settings, bus: Bus) -> None:
         n_split=settings.n_split,
         max_rate_hz=settings.max_rate_hz,
         log=log,
+        service="detic",
     )
