@@ -74,9 +74,9 @@ def test_ros2_key_with_a_bridge_namespace_follows_the_bridges_rule():
 
 
 def test_ros1_config_picks_the_key_form():
-    assert (Ros1Config().cmd_chunk, Ros1Config().sensor_chunks) == ("", ("", "*"))  # both forms read
-    star = Ros1Config(bridge_namespace="*")
-    assert (star.cmd_chunk, star.sensor_chunks) == ("reflexnav", ("", "*"))
+    assert (Ros1Config().cmd_chunk, Ros1Config().sensor_chunks) == ("reflexnav", ("", "*"))  # both forms read
+    bare = Ros1Config(bridge_namespace="")
+    assert (bare.cmd_chunk, bare.sensor_chunks) == ("", ("", "*"))
     named = Ros1Config(bridge_namespace="fetch1")
     assert (named.cmd_chunk, named.sensor_chunks) == ("fetch1", ("fetch1",))
 
@@ -95,10 +95,10 @@ def test_yaw_from_quaternion():
 
 # -- the two serialisations, as the bridges carry them ----------------------------------------
 class Ros1Side:
-    """What zenoh-bridge-ros1 in the form without a namespace chunk (1.0.0-rc.1) puts on and expects on zenoh."""
+    """What zenoh-bridge-ros1 in the form without a namespace chunk puts on and expects on zenoh."""
 
     name = "ros1"
-    config = Ros1Config()
+    config = Ros1Config(bridge_namespace="")
     cmd_key = f"{TWIST_HEX}/{TWIST_MD5}/cmd_vel"
     scan_key = Ros1Codec().topic_key(LASER_SCAN, "/base_scan")
     odom_key = Ros1Codec().topic_key(ODOMETRY, "/odom")
@@ -116,10 +116,10 @@ class Ros1Side:
 
 
 class Ros1StarSide(Ros1Side):
-    """A newer zenoh-bridge-ros1 on its default bridge namespace '*': keys with the chunk '*'."""
+    """A zenoh 1.x zenoh-bridge-ros1 on its default bridge namespace '*': keys with the chunk '*' (the default)."""
 
     name = "ros1"
-    config = Ros1Config(bridge_namespace="*")
+    config = Ros1Config()
     cmd_key = f"{TWIST_HEX}/{TWIST_MD5}/reflexnav/cmd_vel"  # concrete: the base publishes, the bridge matches '*'
     scan_key = Ros1Codec().topic_key(LASER_SCAN, "/base_scan", "*")
     odom_key = Ros1Codec().topic_key(ODOMETRY, "/odom", "*")
@@ -375,7 +375,7 @@ def test_help_and_dry_run_do_not_import_rosbags():
 
 
 async def test_default_ros1_config_reads_the_sensors_in_both_key_forms():
-    side = Ros1Side()  # Ros1Config(): commands without the chunk, sensors in both forms
+    side = Ros1Side()  # commands without the chunk, sensors in both forms (as with the default '*')
     async with running_base(side) as (bus, _, base_bus):
         scans = bus.subscribe_latest(bus.keys.sensors_scan, Scan.decode)
         star = Ros1StarSide()

@@ -138,7 +138,7 @@ async def test_base_subprocess_watchdog_estop_and_sigterm():
         bus.tap(TWIST_KEY_AS_THE_BRIDGE_SUBSCRIBES, ros.on_payload)
         scans = bus.subscribe_latest(bus.keys.sensors_scan, Scan.decode)
         base = Proc.service(
-            "base", port, "--base", "ros1", "--ros1-bridge-namespace", "*",
+            "base", port, "--base", "ros1",
             "--cmd-timeout-ms", str(int(CMD_TIMEOUT_S * 1000)), "--publish-hz", str(PUBLISH_HZ),
             "--max-linear-accel-mps2", "100", "--max-angular-accel-radps2", "100",
         )  # fmt: skip

@@ -78,10 +78,10 @@ def test_stale_scores_are_ignored_and_fallback_is_reported(clock):
 def test_receive_time_also_bounds_age(clock):
     """A remote clock stamping in the future cannot keep an old score alive."""
     ctl = ReflexController(ControlParams())
-    ahead_ns = int(10e9)  # the scorer's clock is 10 s ahead of ours
+    ahead_ns = int(1.5e9)  # the camera's clock is 1.5 s ahead of ours (within max_clock_skew_ms)
     msg = scores(clock, AHEAD).msg
     msg = dataclasses.replace(msg, frame_stamp_ns=msg.frame_stamp_ns + ahead_ns, stamp_ns=msg.stamp_ns + ahead_ns)
-    future = Received("scores/clip", msg, clock.time_ns())  # arrived now, stamped 10 s from now
+    future = Received("scores/clip", msg, clock.time_ns())  # arrived now, stamped 1.5 s from now
     assert step(ctl, clock, clip=future).velocity.reason == "track"  # fresh while it just arrived ...
     clock.advance(0.9)
     assert step(ctl, clock, clip=future).velocity.reason == "track"
@@ -217,3 +217,21 @@ async def test_service_loop_on_memory_bus_with_fake_clock():
             except TimeoutError:
                 break
         assert final.is_zero
+
+
+@pytest.mark.parametrize("skew_s", [10.0, -10.0], ids=["10 s ahead", "10 s behind"])
+def test_scores_and_scans_from_a_skewed_clock_are_not_fresh_and_are_reported(clock, skew_s):
+    ctl = ReflexController(ControlParams())
+    skew_ns = int(skew_s * 1e9)
+    msg = scores(clock, AHEAD).msg
+    msg = dataclasses.replace(msg, frame_stamp_ns=msg.frame_stamp_ns + skew_ns, stamp_ns=msg.stamp_ns + skew_ns)
+    skewed = Received("scores/clip", msg, clock.time_ns())  # it arrived just now
+    d = step(ctl, clock, clip=skewed, detic=None)
+    assert d.velocity.reason == "stale"
+    assert ctl.skew_ns == {"scores/clip": skew_ns}  # what the service logs, naming the key and the skew
+    ctl.skew_ns.clear()
+    good = dict(clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
+    scan = fresh_scan(clock)
+    scan = Received(scan.key, dataclasses.replace(scan.msg, stamp_ns=scan.msg.stamp_ns + skew_ns), scan.received_ns)
+    d = step(ctl, clock, scan=scan, **good)
+    assert d.velocity.reason == "blocked" and "no fresh scan" in d.note and "sensors/scan" in ctl.skew_ns

@@ -71,7 +71,7 @@ async def test_kill_fusion_stops_the_robot_restart_resumes_estop_holds():
         bus.tap(TWIST_KEY_AS_THE_BRIDGE_SUBSCRIBES, ros.on_payload)
         holder = CurrentInstruction(bus)  # also answers the restarted fusion's query
         base = Proc.service(
-            "base", port, "--base", "ros1", "--ros1-bridge-namespace", "*", "--cmd-timeout-ms", str(int(CMD_TIMEOUT_S * 1000)),
+            "base", port, "--base", "ros1", "--cmd-timeout-ms", str(int(CMD_TIMEOUT_S * 1000)),
             "--max-linear-accel-mps2", "100", "--max-angular-accel-radps2", "100",
         )  # fmt: skip
         fusion = fusion_proc(port)

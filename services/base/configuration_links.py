@@ -40,19 +40,20 @@ class Ros1Config(RosTopicsConfig):
     """``--base ros1``: zenoh-bridge-ros1's keys, ``{hex(type)}/{md5}[/{bridge ns}]/{topic}``.
 
     zenoh-bridge-ros1 builds its keys in two forms (``make_zenoh_key`` in its
-    ``topic_utilities.rs``): without a namespace chunk (release 1.0.0-rc.1;
-    and newer bridges given a namespace of their own), and with one (newer
-    bridges on their default namespace ``*``, literally). ``bridge_namespace``
-    says which: ``""`` the form without the chunk, ``*`` any chunk (the
-    command then goes under ``cmd_namespace``, which the bridge's ``*``
-    matches), anything else that exact chunk. The sensors are read in both
-    forms unless a concrete chunk is given.
+    ``topic_utilities.rs``): with a namespace chunk (the builds on zenoh 1.x,
+    on their default bridge namespace ``*``, literally) and without one
+    (those builds given a namespace of their own, and the older builds on
+    zenoh 0.x, such as release 1.0.0-rc.1, which cannot join a zenoh 1.x
+    router anyway). ``bridge_namespace`` says which: ``*`` (the default) any
+    chunk (the command goes under ``cmd_namespace``, which the bridge's ``*``
+    matches), ``""`` the form without the chunk, anything else that exact
+    chunk. The sensors are read in both forms unless a concrete chunk is given.
     """
 
     bridge_namespace: str = setting(
-        "",
-        "the bridge's namespace chunk: '' = keys without one (zenoh-bridge-ros1 1.0.0-rc.1), "
-        "'*' = a bridge on its default namespace '*', or a chunk of your own",
+        "*",
+        "the bridge's namespace chunk: '*' = a zenoh 1.x bridge on its default namespace (keys .../*/topic), "
+        "'' = keys without one (a bridge given a namespace of its own), or a chunk your bridge's keys carry",
     )
     cmd_namespace: str = setting(
         "reflexnav", "with bridge_namespace '*': the concrete chunk the command is published under (the bridge's '*' matches it)"

@@ -34,6 +34,7 @@ the gate.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -197,6 +198,9 @@ async def main(settings: Settings, bus: Bus) -> None:
             for relay in link.relays():
                 tasks.create_task(relay)
     finally:
-        # Whatever ends the bridge (SIGINT/SIGTERM cancel it), the robot is last told zero.
+        # Whatever ends the bridge (SIGINT/SIGTERM cancel it), the robot is last told zero, and that zero
+        # has left this process before the session closes (a service manager stops everything at once).
         bridge.send(ZERO)
+        with contextlib.suppress(Exception):
+            await asyncio.shield(bus.flush())
         log.info("sent zero on shutdown", extra={"fields": {"to": link.target}})

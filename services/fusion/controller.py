@@ -6,7 +6,9 @@ tests drive it with a fake clock. The rules, in order:
 1. e-stop engaged → zero, ``estop``;
 2. no instruction or the empty one → zero, ``idle``;
 3. scores are used only while fresh (younger than ``stale_after_ms`` by both
-   the frame's stamp and the local receive time) and for the current
+   the frame's stamp and the local receive time, and stamped within
+   ``max_clock_skew_ms`` of their arrival: a skewed clock is reported, not
+   trusted; scans likewise) and for the current
    instruction id; mode ``all`` with one modality fresh falls back to it
    (``mode`` says ``all:clip`` / ``all:detic``); none fresh → zero, ``stale``;
 4. heading and command by the paper's rules (services.fusion.logic); no
@@ -44,6 +46,7 @@ class ControlParams:
     require_scan: bool = True
     scan_timeout_ms: float = 500.0
     ema_alpha: float = 0.0
+    max_clock_skew_ms: float = 2000.0
 
 
 @dataclass(frozen=True)
@@ -78,19 +81,33 @@ class _Smoother:
 class ReflexController:
     def __init__(self, params: ControlParams) -> None:
         self.p = params
+        #: Keys whose last message was stamped too far from its arrival: key -> skew (ns, + = ahead of us).
+        self.skew_ns: dict[str, int] = {}
         self._smooth = {"clip": _Smoother(params.ema_alpha), "detic": _Smoother(params.ema_alpha)}
+
+    def _fresh(self, got: Received, stamp_ns: int, now_ns: int, limit_ms: float) -> bool:
+        """Younger than ``limit_ms`` by its stamp and by its arrival, and stamped by a clock that agrees with ours.
+
+        A stamp further than ``max_clock_skew_ms`` from the moment the
+        message arrived (10 s ahead, or behind) is a skewed or broken clock:
+        the message is not fresh, and :attr:`skew_ns` says so per key.
+        """
+        skew_ns = stamp_ns - got.received_ns
+        if abs(skew_ns) > self.p.max_clock_skew_ms * 1e6:
+            self.skew_ns[got.key] = skew_ns
+            return False
+        age_ns = max(now_ns - stamp_ns, now_ns - got.received_ns)
+        return age_ns < limit_ms * 1e6
 
     def _fresh_scores(self, got: Received[Scores] | None, now_ns: int, ins: Instruction) -> Scores | None:
         if got is None or got.msg.instruction_id != ins.id:
             return None
-        age_ns = max(now_ns - got.msg.frame_stamp_ns, now_ns - got.received_ns)
-        return got.msg if age_ns < self.p.stale_after_ms * 1e6 else None
+        return got.msg if self._fresh(got, got.msg.frame_stamp_ns, now_ns, self.p.stale_after_ms) else None
 
     def _fresh_scan(self, got: Received[Scan] | None, now_ns: int) -> Scan | None:
         if got is None:
             return None
-        age_ns = max(now_ns - got.msg.stamp_ns, now_ns - got.received_ns)
-        return got.msg if age_ns < self.p.scan_timeout_ms * 1e6 else None
+        return got.msg if self._fresh(got, got.msg.stamp_ns, now_ns, self.p.scan_timeout_ms) else None
 
     def step(
         self,

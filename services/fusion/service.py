@@ -15,6 +15,8 @@ services.fusion.controller; this module only wires them to the bus.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import dataclasses
 import logging
 from dataclasses import dataclass
@@ -23,6 +25,7 @@ from common.bus import Bus, Traffic
 from common.clock import ticks
 from common.estop import LatchedEStop
 from common.instruction import CurrentInstruction
+from common.log import RateLimitedLog
 from common.messages import Scan, Scores, Velocity
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
@@ -59,6 +62,10 @@ class Settings(_Base):
     require_scan: bool = setting(True, "no linear motion without a fresh scan (turn off only in simulation)")
     scan_timeout_ms: float = setting(500.0, "a scan older than this is not fresh", min=1.0, max=60000.0)
     ema_alpha: float = setting(0.0, "smoothing of a_i over frames: weight of the past, 0 = off", min=0.0, max=0.99)
+    max_clock_skew_ms: float = setting(
+        2000.0, "scores and scans stamped further than this from their arrival are not fresh (a skewed clock)",
+        min=1.0, max=60000.0,
+    )
 
     def check(self) -> None:
         if self.stop_distance_m and self.stop_distance_m < self.robot_half_width_m:
@@ -86,12 +93,17 @@ async def main(settings: Settings, bus: Bus) -> None:
                           "rate_hz": settings.rate_hz, "preset": settings.preset or "-"}},
     )
     last_note = last_reason = None
+    skew_log = RateLimitedLog(log)
     try:
         async for _ in ticks(settings.rate_hz, bus.clock):
             decision = controller.step(
                 bus.clock.time_ns(), instruction.current(), clip.latest(), detic.latest(), scan.latest(), estop.engaged
             )
             pub.put(decision.velocity)
+            while controller.skew_ns:
+                key, skew = controller.skew_ns.popitem()
+                skew_log.warning(key, "clock skew: a message stamped far from its arrival is not used as fresh",
+                                 key=key, skew_s=round(skew / 1e9, 2))  # fmt: skip
             v = decision.velocity
             if decision.note != last_note or v.reason != last_reason:
                 level = logging.INFO if v.reason in ("track", "idle") and not decision.note else logging.WARNING
@@ -100,3 +112,5 @@ async def main(settings: Settings, bus: Bus) -> None:
     finally:
         # Leaving the loop (shutdown, crash): tell the base to stop now rather than at its timeout.
         pub.put(Velocity(bus.clock.time_ns(), 0.0, 0.0, 0.0, reason="idle"))
+        with contextlib.suppress(Exception):
+            await asyncio.shield(bus.flush())
