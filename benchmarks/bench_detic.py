@@ -20,12 +20,23 @@ device and thread count it ran with):
   with no cache, and with the sentence cache holding them (the ratio is
   measured in the same run), plus one instruction;
 * the whole scorer (tiny detector + real MiniLM) per frame, as the service
-  runs it.
+  runs it;
+* Detic, the paper's detector, where ``make setup-detic`` installed it: its
+  R18 and SwinB architectures built from Detic's configs with random
+  weights (saved and loaded back as ``--detic-weights``), ``detect()`` on the
+  band at Detic's threshold 0.5 (fp32, masks off, as the backend runs it);
+  and the 1203-class zero-shot classifier from open_clip's ViT-B-32 text
+  tower (prompts cut to their longest) against Detic's own text encoder
+  (77 tokens), on the same prompts in the same run.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -136,4 +147,60 @@ def run(quick: bool) -> list[Row]:
     scorer.prepare(instruction)
     t = median_time_s(lambda: scorer.score([band]), repeats=repeats, warmup=2)
     rows.append(Row("scorer per frame: tiny owlvit + MiniLM", t * 1e3, "ms", f"{where}; no sentence cache"))
+    rows += detic_rows(quick, band, vocabulary, device, where)
+    return rows
+
+
+def detic_rows(quick: bool, band: np.ndarray, vocabulary, device: str, where: str) -> list[Row]:
+    """Detic R18 and SwinB on the band, and the classifier's two text encoders; [] without detectron2/Detic."""
+    if any(importlib.util.find_spec(m) is None for m in ("detectron2", "detic", "centernet")):
+        print("bench detic: detectron2/Detic not installed (make setup-detic): no Detic rows", file=sys.stderr)
+        return []
+    import torch
+
+    from services.detic.detectors.detic import DeticDetector, clip_text_encoder, import_detic, zero_shot_classifier
+    from services.detic.offline import DETIC_R18, DETIC_SWINB, detic_checkout, save_random_detic
+
+    rows: list[Row] = []
+    checkout = detic_checkout()
+    repeats = 3 if quick else 7
+    with tempfile.TemporaryDirectory(prefix="bench-detic-") as tmp:
+        for arch, config in (("R18", DETIC_R18), ("SwinB", DETIC_SWINB)):
+            weights = save_random_detic(Path(tmp) / f"detic-{arch}-random.pth", config, seed=0)
+            t0 = time.perf_counter()
+            detector = DeticDetector(str(checkout / config), str(weights), vocabulary, device=device, clip_pretrained="random")
+            load_s = time.perf_counter() - t0
+            weights.unlink()
+            rows.append(Row(f"detic {arch}: build + 1203-class classifier", load_s, "s", f"{where}; once at start, single run"))
+            h, w = detector.model_inputs(band)["image"].shape[1:]
+            count = [0]
+
+            def detect() -> None:
+                count[0] = len(detector.detect([band])[0])
+                if device.startswith("cuda"):
+                    torch.cuda.synchronize()
+
+            t = median_time_s(detect, repeats=repeats, warmup=1)
+            note = f"{where}; resized to {w}x{h}, fp32, threshold 0.5; random weights: {count[0]} boxes kept"
+            rows.append(Row(f"detic {arch}: detect() on the band", t * 1e3, "ms", note))
+            detector = None  # free it before the next architecture is built
+
+    # The classifier: the same prompts through both encoders (random weights: the arithmetic is the real one).
+    names = list(vocabulary.names)
+    encode, _ = clip_text_encoder("random", device=device)
+    t_all = median_time_s(lambda: zero_shot_classifier(names, encode), repeats=1 if quick else 3, warmup=0)
+    rows.append(Row("classifier: open_clip text tower, 1203 LVIS prompts", t_all, "s", f"{where}; prompts cut to their longest"))
+    subset = names[:: max(1, len(names) // 128)][:128]
+    detic_encoder = import_detic()["text_encoder"].build_text_encoder(pretrain=False).to(device).eval()
+
+    def detic_encode(texts: list[str]):
+        with torch.inference_mode():
+            return detic_encoder(texts)
+
+    t_ours = median_time_s(lambda: zero_shot_classifier(subset, encode), repeats=3, warmup=1)
+    t_theirs = median_time_s(lambda: zero_shot_classifier(subset, detic_encode), repeats=1 if quick else 3, warmup=0)
+    note = f"{where}; {len(subset)} LVIS prompts, same run"
+    rows.append(Row("classifier: open_clip text tower, 128 prompts", t_ours * 1e3, "ms", note))
+    rows.append(Row("classifier: Detic's text encoder (77 tokens), 128 prompts", t_theirs * 1e3, "ms", note))
+    rows.append(Row("classifier: Detic's encoder / open_clip, trimmed", t_theirs / t_ours, "x", "same run"))
     return rows

@@ -6,7 +6,7 @@ No model and no torch here: plain arrays in, plain arrays out.
 from __future__ import annotations
 
 import fnmatch
-import importlib.util
+import sys
 import tomllib
 from pathlib import Path
 
@@ -341,11 +341,12 @@ def test_select_detections_uses_each_class_threshold():
     assert keep.tolist() == [True, False, True, False]
 
 
-@pytest.mark.skipif(importlib.util.find_spec("detectron2") is not None, reason="detectron2 is installed here")
-def test_detic_backend_without_detectron2_fails_with_install_steps():
+def test_detic_backend_without_detectron2_fails_with_install_steps(monkeypatch):
+    for name in ("detectron2", "detectron2.config", "centernet", "detic"):
+        monkeypatch.setitem(sys.modules, name, None)  # `import detectron2` now fails, installed or not
     with pytest.raises(ModelUnavailable) as err:
         DeticDetector("cfg.yaml", "model.pth", parse_vocabulary("cup\n", "v"))
-    assert "pip install 'git+https://github.com/facebookresearch/detectron2.git'" in str(err.value)
+    assert "make setup-detic" in str(err.value) and "git+https://github.com/facebookresearch/detectron2.git" in str(err.value)
     assert "--detic-config" in str(err.value) and "--detector owlvit" in INSTALL_HINT
 
 

@@ -1,4 +1,4 @@
-"""Offline stand-ins for OWL-ViT: a CLIP tokenizer from local files, random-weight model folders.
+"""Offline stand-ins for the detectors: a CLIP tokenizer from local files, random-weight models on disk.
 
 Where no model hub can be reached (tests, benchmarks, air-gapped machines),
 two things are still possible:
@@ -13,6 +13,12 @@ two things are still possible:
   path it uses for real weights. ``size="base"`` has the shape of
   ``google/owlvit-base-patch32`` (for timing), ``size="tiny"`` is a few MB
   (for tests).
+
+* :func:`save_random_detic` builds Detic's model from one of its configs
+  with random weights (as detectron2 initialises it) and saves its state
+  dict as detectron2 checkpoints hold it (``{"model": ...}``), which
+  ``--detic-weights`` loads back like a file from Detic's model zoo. It
+  needs detectron2 and Detic (``make setup-detic``).
 
 Random weights detect nothing meaningful; they exercise the code, not the
 model.
@@ -88,3 +94,44 @@ def save_random_owlvit(folder: str | Path, size: str = "tiny", seed: int = 0) ->
     model.save_pretrained(folder)
     processor.save_pretrained(folder)
     return folder
+
+
+#: Detic's configs the tests and the benchmark build (paths under a Detic checkout).
+DETIC_R18 = "configs/Detic_LCOCOI21k_CLIP_R18_640b32_4x_ft4x_max-size.yaml"
+DETIC_SWINB = "configs/Detic_LCOCOI21k_CLIP_SwinB_896b32_4x_ft4x_max-size.yaml"
+
+
+def detic_checkout(detic_root: str = "") -> Path:
+    """The Detic checkout in use: ``detic_root``, else the one the importable ``detic`` package lives in."""
+    from services.detic.detectors.detic import import_detic
+
+    if detic_root:
+        return Path(detic_root).expanduser().resolve()
+    mods = import_detic("")
+    return Path(mods["detic_config"].__file__).resolve().parents[1]
+
+
+def save_random_detic(path: str | Path, config: str = DETIC_R18, *, seed: int = 0, detic_root: str = "") -> Path:
+    """Write a random-weights checkpoint of Detic's model for ``config`` to ``path``; returns ``path``.
+
+    ``config`` is a config file, or a path relative to the Detic checkout
+    (:data:`DETIC_R18`, :data:`DETIC_SWINB`). The model is built the way
+    the ``detic`` detector builds it (``detic_cfg``), with torch's generator
+    seeded by ``seed``, and saved whole (mask head and classifier included) as a
+    zoo file is.
+    """
+    import torch
+
+    from services.detic.detectors.detic import build_detic_model, detic_cfg, import_detic
+
+    mods = import_detic(detic_root)
+    config_file = Path(config)
+    if not config_file.is_absolute() and not config_file.is_file():
+        config_file = detic_checkout(detic_root) / config
+    cfg = detic_cfg(mods, str(config_file), detic_root=detic_root, device="cpu", mask_on=True)
+    torch.manual_seed(seed)
+    model = build_detic_model(mods, cfg)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": model.state_dict()}, path)
+    return path
