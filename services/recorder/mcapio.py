@@ -1,0 +1,146 @@
+"""Bus payloads to and from MCAP: one channel per key, a schema name per message type.
+
+Channels: the topic is the concrete zenoh key. Schemas, by key:
+
+* a reflexnav key (``frames/equirect``, ``scores/clip``, ... under any
+  namespace): ``reflexnav.<Type>`` (``reflexnav.Frame``, ``reflexnav.Scores``),
+  message encoding ``reflexnav-frame`` for frames (header and pixels, docs/design.md)
+  and ``msgpack`` for the rest;
+* a zenoh-bridge-ros1 key (``{hex(type)}/{md5}/...``): the ROS type, schema
+  encoding ``ros1msg`` with the full message definition (rosbags), message
+  encoding ``ros1``;
+* anything else: no schema, message encoding ``raw``.
+
+``log_time`` is when the recorder received the message, ``publish_time``
+the message's own ``stamp_ns`` when it has one.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+from common import keys as _keys
+from common.messages import MESSAGE_FOR_KEY, peek_header
+
+PROFILE = "reflexnav"
+_ROS1_KEY = re.compile(r"^([0-9a-f]+)/([0-9a-f]{32})/(.+)$")
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """One message read back: its key, when it was received (ns) and its payload as published."""
+
+    key: str
+    log_time_ns: int
+    payload: bytes
+
+
+def message_type(key: str) -> str | None:
+    """The reflexnav message type name of a concrete key under any namespace, or None."""
+    for name, cls in MESSAGE_FOR_KEY.items():
+        if key == name or key.endswith("/" + name):
+            return cls.__name__
+    return None
+
+
+def ros1_type(key: str) -> str | None:
+    """``geometry_msgs/Twist`` for a zenoh-bridge-ros1 key, or None."""
+    m = _ROS1_KEY.match(key)
+    if not m:
+        return None
+    try:
+        name = bytes.fromhex(m.group(1)).decode("ascii")
+    except ValueError:
+        return None
+    return name if re.fullmatch(r"[A-Za-z_]\w*/[A-Za-z_]\w*", name) else None
+
+
+class McapRecorder:
+    """Writes payloads to an MCAP file, registering a channel (and schema) per key on first sight."""
+
+    def __init__(self, out: BinaryIO) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        # Uncompressed: frames are noise-like pixels or JPEG already, and compressing them costs a core.
+        self._writer = Writer(out, compression=CompressionType.NONE)
+        self._writer.start(profile=PROFILE, library="reflexnav")
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[tuple[str, str], int] = {}
+        self._sequence: dict[str, int] = {}
+        self.messages = 0
+
+    def _schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = self._schemas.get((name, encoding))
+        if sid is None:
+            sid = self._schemas[(name, encoding)] = self._writer.register_schema(name=name, encoding=encoding, data=data)
+        return sid
+
+    def _channel(self, key: str) -> int:
+        cid = self._channels.get(key)
+        if cid is not None:
+            return cid
+        ours, ros = message_type(key), ros1_type(key)
+        if ours is not None:
+            sid = self._schema(f"reflexnav.{ours}", "", b"")
+            encoding = "reflexnav-frame" if ours == "Frame" else "msgpack"
+        elif ros is not None:
+            sid = self._schema(ros, "ros1msg", _ros1_definition(ros))
+            encoding = "ros1"
+        else:
+            sid, encoding = 0, "raw"
+        cid = self._channels[key] = self._writer.register_channel(topic=key, message_encoding=encoding, schema_id=sid)
+        return cid
+
+    def add(self, key: str, log_time_ns: int, payload: bytes) -> None:
+        header = peek_header(payload) if message_type(key) else None
+        stamp = header.get("stamp_ns") if header else None
+        seq = self._sequence[key] = self._sequence.get(key, -1) + 1
+        self._writer.add_message(
+            self._channel(key), log_time=log_time_ns, data=payload,
+            publish_time=stamp if isinstance(stamp, int) and stamp >= 0 else log_time_ns, sequence=seq,
+        )  # fmt: skip
+        self.messages += 1
+
+    def finish(self) -> None:
+        self._writer.finish()
+
+
+def read(path: str | Path, keys: str | None = None) -> Iterator[Recorded]:
+    """The recording's messages in log-time order (``keys``: a zenoh key expression to keep)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            if keys is None or _keys.key_matches(keys, channel.topic):
+                yield Recorded(channel.topic, message.log_time, bytes(message.data))
+
+
+def summary(path: str | Path) -> dict[str, tuple[str, int]]:
+    """{key: (schema name, message count)} of a recording."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        stats = make_reader(f).get_summary()
+    if stats is None:
+        return {}
+    counts = stats.statistics.channel_message_counts if stats.statistics else {}
+    out = {}
+    for cid, channel in stats.channels.items():
+        schema = stats.schemas.get(channel.schema_id)
+        out[channel.topic] = (schema.name if schema else "", counts.get(cid, 0))
+    return out
+
+
+def _ros1_definition(ros_type: str) -> bytes:
+    try:
+        from rosbags.typesys import Stores, get_typestore
+
+        store = get_typestore(Stores.ROS1_NOETIC)
+        pkg, name = ros_type.split("/")
+        return store.generate_msgdef(f"{pkg}/msg/{name}")[0].encode()
+    except Exception:  # an unknown type, or no rosbags: the name still says what it is
+        return b""

@@ -1,0 +1,145 @@
+"""``reflexnav view``: watch a run live in Rerun, or save it to an .rrd file.
+
+    reflexnav view                         # a Rerun viewer window (needs a display)
+    reflexnav view --save run.rrd          # record instead of showing
+    reflexnav view --headless              # no display: save to reflexnav-view.rrd (or --save PATH)
+    reflexnav view --scene basic           # also draw the simulated room from above
+
+It subscribes to every key of the namespace latest-only, so it never slows
+the pipeline: when drawing lags, it skips to the newest message of each key
+and says every few seconds how many it skipped. What is drawn where:
+services.view.viewer. Ends at Ctrl-C or ``--duration-s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from common.bus import ZenohBus
+from common.cliparse import Command, Parser, usage_error
+from common.keys import Keys
+from common.log import RateLimitedLog, add_log_arguments, log_options, setup_logging
+from common.keys import SIM_TRUTH
+from common.messages import Detections, Frame, Instruction, Scores, SimTruth, Velocity
+from common.service import _run
+from common.zconfig import BusConfigError, add_bus_arguments, bus_options_from_args, init_zenoh_log, zenoh_config
+
+log = logging.getLogger("view")
+DEFAULT_SAVE = "reflexnav-view.rrd"
+#: How often a lagging viewer says how much it skipped.
+DROP_REPORT_S = 5.0
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
+
+
+async def view(bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None) -> int:
+    from services.view.viewer import ViewLogger
+
+    logger = ViewLogger(rec, scene)
+    keys = bus.keys
+    feeds: list[tuple[str, Any, Callable[[Any], None]]] = [
+        (keys.frames_equirect, Frame.decode, logger.frame),
+        (keys.key(SIM_TRUTH), SimTruth.decode, logger.truth),
+        (keys.scores_clip, Scores.decode, lambda m: logger.scores(m, "clip")),
+        (keys.scores_detic, Scores.decode, lambda m: logger.scores(m, "detic")),
+        (keys.detections_detic, Detections.decode, logger.detections),
+        (keys.cmd_velocity, Velocity.decode, logger.velocity),
+        (keys.cmd_instruction, Instruction.decode, logger.instruction),
+    ]
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, stop.set)
+    drops = RateLimitedLog(log, interval_s=DROP_REPORT_S)
+    consumed: dict[str, int] = {}
+    subs = []
+
+    async def pump(name: str, sub: Any, draw: Callable[[Any], None]) -> None:
+        consumed[name] = 0
+        async for got in sub:
+            try:
+                draw(got.msg)
+            except Exception as exc:  # one odd message must not end the view
+                log.warning("could not draw", extra={"fields": {"key": got.key, "error": f"{type(exc).__name__}: {exc}"}})
+            consumed[name] += 1
+            skipped = sub.received - consumed[name]
+            if skipped > 0:
+                drops.warning(name, "the viewer lags: it skipped to the newest messages", key=name, skipped=skipped)
+            await asyncio.sleep(0)
+
+    async with bus:
+        tasks = []
+        for key, decode, draw in feeds:
+            sub = bus.subscribe_latest(key, decode, fetch_current=(key == keys.cmd_instruction))
+            subs.append(sub)
+            tasks.append(asyncio.create_task(pump(key, sub, draw)))
+        print(f"viewing {keys.key('**')}; Ctrl-C to stop", file=sys.stderr)
+        try:
+            await asyncio.wait_for(stop.wait(), duration_s)
+        except TimeoutError:
+            pass
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    skipped = sum(sub.received for sub in subs) - sum(consumed.values())
+    print(f"viewed {sum(consumed.values())} messages, skipped {max(skipped, 0)} to keep up")
+    return 0
+
+
+def main(argv: Sequence[str], prog: str) -> int:
+    parser = Parser(prog=prog, description=__doc__)
+    parser.add_argument("--save", type=Path, metavar="FILE.rrd", help="record to this file instead of opening a viewer")
+    parser.add_argument("--headless", action="store_true", help=f"no display: save (to --save, or {DEFAULT_SAVE})")
+    parser.add_argument("--scene", help="draw this simulated scene from above (a shipped name or a file)")
+    parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    add_bus_arguments(parser)
+    add_log_arguments(parser, formats=False)
+    args = parser.parse_args(argv)
+    try:
+        options = bus_options_from_args(args)
+        config = zenoh_config(options)
+        level, _ = log_options(args)
+    except (BusConfigError, ValueError) as exc:
+        usage_error(prog, str(exc))
+    if args.duration_s is not None and not 0 < args.duration_s <= 86400:
+        usage_error(prog, f"--duration-s {args.duration_s}: outside (0, 86400]")
+    save = args.save or (Path(DEFAULT_SAVE) if args.headless or not has_display() else None)
+    if save is not None and (save.is_dir() or not save.parent.is_dir()):
+        usage_error(prog, f"--save {save}: not a file in an existing folder")
+    scene = None
+    if args.scene:
+        from services.sim.scene import SceneError, load_scene
+
+        try:
+            scene = load_scene(args.scene)
+        except SceneError as exc:
+            usage_error(prog, f"--scene: {exc}")
+    try:
+        import rerun as rr
+    except ImportError:
+        usage_error(prog, "needs rerun-sdk: pip install 'reflexnav[view]'")
+    setup_logging(level)
+    init_zenoh_log()
+    rec = rr.RecordingStream("reflexnav", recording_id=f"reflexnav-{int(time.time())}")
+    if save is not None:
+        rec.save(str(save))
+        print(f"saving the view to {save}", file=sys.stderr)
+    else:
+        rec.spawn()
+    bus = ZenohBus(config, keys=Keys(options.namespace), describe=options.describe(), shm=options.shm)
+    try:
+        return _run(view(bus, rec, scene, args.duration_s))
+    finally:
+        rec.flush()  # everything logged reaches the file (or the viewer) before the process ends
+
+
+COMMAND = Command("view", "watch a run in Rerun (--save/--headless: to an .rrd file)", main)

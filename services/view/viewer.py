@@ -1,0 +1,152 @@
+"""What ``reflexnav view`` draws: each bus message as Rerun entities, on the time of its stamp.
+
+Entities (a Rerun recording, one timeline ``time`` in wall-clock stamps):
+
+* ``band``: the newest frame (downscaled to at most :data:`BAND_WIDTH_PX`
+  wide), the sector boundaries as vertical lines (``band/sectors``) and the
+  detections' boxes with their labels (``band/detections``);
+* ``sectors/a_clip``, ``sectors/a_detic``, ``sectors/e``: bar charts of each
+  sector's a_i and of e_i = a_clip · a_detic (sector 0 first, behind-left);
+* ``robot/heading``: the chosen heading θ as an arrow in the robot frame
+  (x forward, y left, seen from above), with the best sectors' directions;
+* ``plots/linear_mps``, ``plots/angular_radps``, ``plots/age_ms/clip``,
+  ``plots/age_ms/detic``: the commanded velocity and how old each
+  modality's scores were when fusion used them (staleness);
+* ``log/reason`` (fusion's reason when it changes), ``log/instruction``;
+* with the simulator (``sim/truth``, and the scene when given): ``world``
+  seen from above, the room, the objects, the tasks' targets, the robot and
+  its trajectory.
+
+Pure functions of messages, testable without a viewer: the caller hands a
+``rerun.RecordingStream``. rerun is imported by the caller only.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from common.messages import Detections, Frame, Instruction, Scores, SimTruth, Velocity
+from common.sectors import sector_columns
+
+#: The band is shown at most this wide: enough to read it, small enough to record for minutes.
+BAND_WIDTH_PX = 1000
+_SECTOR_COLOR = (255, 255, 0)
+
+
+class ViewLogger:
+    """Turns messages into Rerun entities on one recording stream."""
+
+    def __init__(self, rec: Any, scene: Any = None) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = rec
+        self.scale = 1.0
+        self._band_size: tuple[int, int] | None = None
+        self._clip: Scores | None = None
+        self._detic: Scores | None = None
+        self._reason: str | None = None
+        self._trajectory: list[tuple[float, float]] = []
+        if scene is not None:
+            self.scene(scene)
+
+    def _at(self, stamp_ns: int) -> None:
+        self.rr.set_time("time", timestamp=stamp_ns / 1e9, recording=self.rec)
+
+    def log(self, path: str, entity: Any, *, static: bool = False) -> None:
+        self.rr.log(path, entity, static=static, recording=self.rec)
+
+    # -- the band -----------------------------------------------------------------------
+    def frame(self, frame: Frame) -> None:
+        import cv2
+
+        image = frame.image()
+        width = frame.width
+        if width > BAND_WIDTH_PX:
+            self.scale = BAND_WIDTH_PX / width
+            image = cv2.resize(image, (BAND_WIDTH_PX, max(1, round(frame.height * self.scale))), interpolation=cv2.INTER_AREA)
+        else:
+            self.scale = 1.0
+        self._at(frame.stamp_ns)
+        self.log("band", self.rr.Image(np.ascontiguousarray(image)))
+        self._band_size = (frame.width, frame.height)
+
+    def _sector_lines(self, n: int) -> None:
+        if self._band_size is None:
+            return
+        width, height = self._band_size
+        starts = [int(cols[0]) for cols in sector_columns(width, n, 0.0)]
+        strips = [[[u * self.scale, 0.0], [u * self.scale, height * self.scale]] for u in starts]
+        self.log("band/sectors", self.rr.LineStrips2D(strips, colors=_SECTOR_COLOR))
+
+    def detections(self, det: Detections) -> None:
+        self._at(det.stamp_ns)
+        boxes = np.asarray(det.boxes_xyxy, dtype=np.float64).reshape(-1, 4) * self.scale
+        self.log(
+            "band/detections",
+            self.rr.Boxes2D(array=boxes, array_format=self.rr.Box2DFormat.XYXY, labels=list(det.labels)),
+        )
+
+    # -- scores and the decision ------------------------------------------------------------
+    def scores(self, scores: Scores, model: str) -> None:
+        self._at(scores.stamp_ns)
+        if model == "clip":
+            self._clip = scores
+        else:
+            self._detic = scores
+        self.log(f"sectors/a_{model}", self.rr.BarChart(np.asarray(scores.normalized)))
+        self._sector_lines(scores.n)
+        clip, detic = self._clip, self._detic
+        if clip is not None and detic is not None and clip.n == detic.n:
+            self.log("sectors/e", self.rr.BarChart(np.asarray(clip.normalized) * np.asarray(detic.normalized)))
+
+    def velocity(self, v: Velocity) -> None:
+        self._at(v.stamp_ns)
+        self.log("plots/linear_mps", self.rr.Scalars(math.hypot(v.linear_x_mps, v.linear_y_mps)))
+        self.log("plots/angular_radps", self.rr.Scalars(v.angular_z_radps))
+        for model, got in (("clip", self._clip), ("detic", self._detic)):
+            if got is not None:
+                self.log(f"plots/age_ms/{model}", self.rr.Scalars(max(0.0, (v.stamp_ns - got.frame_stamp_ns) / 1e6)))
+        if v.reason == "track" or v.reason == "blocked":
+            vec = [math.cos(v.heading_rad), math.sin(v.heading_rad)]
+            self.log("robot/heading", self.rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[vec], labels=[f"{math.degrees(v.heading_rad):.0f}°"]))
+        if v.reason != self._reason:
+            self._reason = v.reason
+            self.log("log/reason", self.rr.TextLog(f"{v.reason} ({v.mode or '-'})"))
+
+    def instruction(self, ins: Instruction) -> None:
+        self._at(ins.stamp_ns)
+        self.log("log/instruction", self.rr.TextLog(f"#{ins.id}: {ins.text or '(stop)'}"))
+
+    # -- the simulated world, from above ----------------------------------------------------------
+    def scene(self, scene: Any) -> None:
+        room = np.vstack([scene.room, scene.room[:1]])
+        self.log("world/room", self.rr.LineStrips2D([room.tolist()], colors=(200, 200, 200)), static=True)
+        footprints = [np.vstack([o.footprint, o.footprint[:1]]).tolist() for o in scene.objects]
+        if footprints:
+            self.log(
+                "world/objects",
+                self.rr.LineStrips2D(footprints, colors=[tuple(o.color) for o in scene.objects],
+                                     labels=[o.label for o in scene.objects]),  # fmt: skip
+                static=True,
+            )
+        if scene.tasks:
+            self.log(
+                "world/targets",
+                self.rr.Points2D([list(t.target) for t in scene.tasks], radii=[t.success_radius for t in scene.tasks],
+                                 labels=[t.instruction for t in scene.tasks], colors=(0, 200, 0)),  # fmt: skip
+                static=True,
+            )
+
+    def truth(self, truth: SimTruth) -> None:
+        self._at(truth.frame_stamp_ns)
+        self._trajectory.append((truth.x_m, truth.y_m))
+        self.log("world/robot", self.rr.Points2D([[truth.x_m, truth.y_m]], radii=[0.3], colors=(255, 80, 80)))
+        heading = [math.cos(truth.yaw_rad) * 0.5, math.sin(truth.yaw_rad) * 0.5]
+        self.log("world/robot/heading", self.rr.Arrows2D(origins=[[truth.x_m, truth.y_m]], vectors=[heading]))
+        self.log("world/trajectory", self.rr.LineStrips2D([self._trajectory], colors=(255, 80, 80)))
+        if truth.collided:
+            self.log("log/collision", self.rr.TextLog(f"collision: {truth.collision}"))

@@ -1,0 +1,61 @@
+"""reflexnav view --headless --save: a file Rerun itself loads back, with the entities a run gives."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import shutil
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from common.messages import Detections, Frame, Instruction, Scores, SimTruth, Velocity
+from common.sectors import sector_yaws
+from tests.helpers import endpoint, free_port, router_bus
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+RERUN = shutil.which("rerun", path=str(sys.executable).rsplit("/", 1)[0])
+
+
+def rerun_cli(*args: str) -> str:
+    import subprocess
+
+    out = subprocess.run([RERUN, *args], capture_output=True, text=True, timeout=60, env={"RERUN_ANALYTICS": "0", "HOME": "/tmp"})
+    assert out.returncode == 0, out.stderr
+    return out.stdout + out.stderr
+
+
+@pytest.mark.skipif(RERUN is None, reason="the rerun CLI is not installed (pip install 'reflexnav[view]')")
+async def test_view_headless_saves_a_recording_rerun_loads(tmp_path):
+    port = free_port()
+    out = tmp_path / "run.rrd"
+    yaws = tuple(sector_yaws(8).tolist())
+    async with router_bus(port) as bus:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "common.cli", "view", "--headless", "--save", str(out), "--scene", "basic",
+            "--duration-s", "4", "--connect", endpoint(port),
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        await asyncio.sleep(1.5)  # the viewer's session is up
+        image = np.random.default_rng(0).integers(0, 255, (500, 2000, 3), dtype=np.uint8)
+        bus.put(bus.keys.cmd_instruction, Instruction(1, "Go to the kitchen", time.time_ns()))
+        for i in range(10):
+            now = time.time_ns()
+            a = tuple(1.0 if j == 3 else 0.1 for j in range(8))
+            bus.put(bus.keys.frames_equirect, Frame.from_image(image, seq=i, stamp_ns=now))
+            bus.put(bus.keys.scores_clip, Scores("m", i, now, now, 1, yaws, (0.2,) * 8, a))
+            bus.put(bus.keys.scores_detic, Scores("m", i, now, now, 1, yaws, (0.2,) * 8, a))
+            bus.put(bus.keys.detections_detic, Detections(i, now, ("microwave oven",), ((800.0, 100.0, 900.0, 300.0),), (0.9,)))
+            bus.put(bus.keys.cmd_velocity, Velocity(now, 0.3, 0.0, 0.2, math.pi / 8, "all", "track", i))
+            bus.put("sim/truth", SimTruth(i, now, 0.1 * i, 0.05 * i, 0.0, 0.0, 0.3, 0.0, 0.05 * i, False, 2000, 500))
+            await asyncio.sleep(0.1)
+        stdout, stderr = await asyncio.wait_for(proc.communicate(), 60.0)
+    assert proc.returncode == 0, stderr.decode()
+    assert out.stat().st_size > 0
+    assert "verified without error" in rerun_cli("rrd", "verify", str(out))
+    printed = rerun_cli("rrd", "print", str(out))
+    for entity in ("/band", "/band/sectors", "/band/detections", "/sectors/a_clip", "/sectors/e", "/robot/heading",
+                   "/plots/linear_mps", "/log/instruction", "/world/room", "/world/trajectory"):  # fmt: skip
+        assert f" {entity} " in printed, entity
