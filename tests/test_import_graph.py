@@ -81,7 +81,10 @@ def test_services_do_not_import_each_other_except_through_shared_pieces():
         "services.sim": {"services.base", "services.fusion", "services.detic", "services.clip"},
         # The scorers' stand-ins live beside the backends they stand in for and read the simulator's world.
         "services.clip": {"services.detic", "services.sim"},  # the CLIP stand-in scores with the Sentence-BERT encoder
-        "services.detic": {"services.sim"},
+        # Detic's zero-shot classifier comes from the CLIP scorer's own text tower (one download for both).
+        "services.detic": {"services.sim", "services.clip"},
+        # The viewer draws the simulated room from the scene file.
+        "services.view": {"services.sim"},
     }
     wrong = set()
     for m, deps in graph().items():

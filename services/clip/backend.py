@@ -14,6 +14,7 @@ from typing import Any
 
 from common.registry import Registry
 from services.clip.configuration_open_clip import OpenClipConfig
+from services.clip.configuration_oracle import OracleClipConfig
 
 
 @dataclass(frozen=True)
@@ -31,3 +32,4 @@ class ClipContext:
 
 CLIP_BACKENDS = Registry("CLIP backend")
 CLIP_BACKENDS.add("open_clip", OpenClipConfig, "services.clip.loader:build", "open_clip models (the paper's ViT-B-32)", prefix="clip")
+CLIP_BACKENDS.add("oracle", OracleClipConfig, "services.clip.oracle:build", "simulation stand-in: scores from the simulator's ground truth", prefix="oracle")

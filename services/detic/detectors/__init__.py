@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from common.registry import Registry
 from services.detic.detectors.configuration_detic import DeticConfig
+from services.detic.detectors.configuration_oracle import OracleDetectorConfig
 from services.detic.detectors.configuration_owlvit import OwlVitConfig
 
 DETECTORS = Registry("detector")
@@ -19,5 +20,6 @@ DETECTORS.add(
 DETECTORS.add(
     "detic", DeticConfig, "services.detic.detectors.detic:build", "detectron2 + Detic, the paper's detector (built from source)"
 )
+DETECTORS.add("oracle", OracleDetectorConfig, "services.detic.detectors.oracle:build", "simulation stand-in: boxes from the simulator's ground truth")
 
 __all__ = ["DETECTORS", "DeticConfig", "OwlVitConfig"]

@@ -1,0 +1,182 @@
+"""``reflexnav eval`` and ``reflexnav demo``: files, the two ways agreeing, and the demo as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.sim import evaluate
+from tests.helpers import REPO, endpoint, free_port
+
+SCHEMA = {
+    "instruction",
+    "mode",
+    "trial",
+    "step",
+    "start_error_m",
+    "final_error_m",
+    "success",
+    "collided",
+    "time_s",
+    "path_m",
+}
+#: In-process and real time may differ by this much in final error on the same experiment (m): the real-time
+#: loops run at their own phases and the stand-ins' delays vary by some 10 ms, so the robot stops a little
+#: earlier or later in front of the same obstacle.
+AGREEMENT_M = 0.15
+
+
+def run_eval(capsys, *args: str) -> tuple[int, str]:
+    code = evaluate.main(list(args), "reflexnav eval")
+    return code, capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["--scene", "nowhere"], "--scene: nowhere"),
+        (["--modes", "all,walk"], "--modes: walk"),
+        (["--n-split", "4,zero"], "--n-split"),
+        (["--tasks", "9"], "--tasks"),
+        (["--args", "camera=--x"], "--args: unknown service"),
+        (["--args", "fusion=--n-extract 0"], "fusion"),
+        (["--perception", "models", "--miss-rate", "0.2"], "--miss-rate"),
+    ],
+)
+def test_eval_mistakes_are_one_line_and_status_2(capsys, args, field):
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(args, "reflexnav eval")
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("reflexnav eval: ") and field in err and "\n" not in err
+
+
+@pytest.mark.slow
+def test_eval_writes_results_json_markdown_and_plots(capsys, tmp_path):
+    code, out = run_eval(
+        capsys, "--scene", "basic", "--modes", "all,detic", "--trials", "1", "--tasks", "2", "--out", str(tmp_path)
+    )
+    assert code == 0, out
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["scene"] == "basic" and len(data["runs"]) == 2
+    for run in data["runs"]:
+        assert set(run) == SCHEMA
+        assert run["instruction"] == "Look at the microwave oven" and run["step"] == 0 and not run["collided"]
+        assert run["final_error_m"] < run["start_error_m"]
+    md = (tmp_path / "results.md").read_text()
+    assert "| Look at the microwave oven | all | 1 |" in md and "| Look at the microwave oven | detic | 1 |" in md
+    png = tmp_path / "basic-2-look-at-the-microwave-oven.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "[2/2] detic trial 0 step 1: 'Look at the microwave oven'" in out
+
+
+@pytest.mark.slow
+def test_eval_sweep_writes_one_set_per_setting_and_a_comparison(capsys, tmp_path):
+    code, out = run_eval(
+        capsys,
+        "--scene",
+        "basic",
+        "--modes",
+        "detic",
+        "--trials",
+        "1",
+        "--tasks",
+        "2",
+        "--n-extract",
+        "1,3",
+        "--out",
+        str(tmp_path),
+    )
+    assert code == 0, out
+    for label in ("n_extract=1", "n_extract=3"):
+        assert json.loads((tmp_path / label / "results.json").read_text())["runs"]
+    sweep = (tmp_path / "sweep.md").read_text()
+    assert "`n_extract=1`" in sweep and "`n_extract=3`" in sweep
+    assert [s["setting"] for s in json.loads((tmp_path / "sweep.json").read_text())["settings"]] == [
+        {"n_extract": 1},
+        {"n_extract": 3},
+    ]
+
+
+@pytest.mark.slow
+def test_sector_profile_prints_mean_a_per_sector_at_n_split_4(capsys, tmp_path):
+    code, out = run_eval(capsys, "--scene", "basic", "--sector-profile", "--out", str(tmp_path))
+    assert code == 0
+    profile = json.loads((tmp_path / "sector-profile.json").read_text())
+    assert profile["n_split"] == 4 and profile["frames"] == 10 and len(profile["instructions"]) == 3
+    kitchen = profile["instructions"]["Go to the kitchen"]
+    # at the start the kitchen is ahead: sector 1 (+45°) or 2 (-45°) of four is the best one, in every modality
+    for name in ("clip", "detic", "all"):
+        assert max(range(4), key=lambda i: kitchen[name][i]) in (1, 2), (name, kitchen[name])
+    assert "N_split = 4" in out and "'Go to the desk'" in out
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_in_process_and_realtime_agree_on_a_short_experiment(capsys, tmp_path):
+    """The same experiment both ways: every service as its own process over zenoh, and in one process."""
+    common = ["--scene", "basic", "--modes", "all", "--trials", "1", "--tasks", "2,3"]
+    code, out = run_eval(capsys, *common, "--out", str(tmp_path / "fast"))
+    assert code == 0, out
+    code, out = run_eval(
+        capsys, *common, "--realtime", "--listen", endpoint(free_port()), "--out", str(tmp_path / "rt")
+    )
+    assert code == 0, out
+    fast = json.loads((tmp_path / "fast" / "results.json").read_text())["runs"]
+    rt = json.loads((tmp_path / "rt" / "results.json").read_text())["runs"]
+    assert len(fast) == len(rt) == 2
+    for f, r in zip(fast, rt):
+        assert (f["instruction"], f["trial"]) == (r["instruction"], r["trial"])
+        assert f["start_error_m"] == pytest.approx(r["start_error_m"], abs=1e-3), "the same perturbed start"
+        assert f["success"] == r["success"] and f["collided"] == r["collided"] is False
+        assert abs(f["final_error_m"] - r["final_error_m"]) <= AGREEMENT_M, (f, r)
+    logs = tmp_path / "rt" / "logs"
+    assert {p.stem for p in logs.glob("*.log")} == {"sim", "clip", "detic", "fusion", "base"}
+    assert "bridging base=ros1" in (logs / "base.log").read_text()
+
+
+def demo(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "common.cli", "demo", "--headless", "--listen", endpoint(free_port()), *args],
+        cwd=REPO, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_demo_headless_on_the_shipped_scene(tmp_path):
+    done = demo("--out", str(tmp_path))  # conftest sets HF_HUB_OFFLINE: no weights here, so the stand-ins
+    assert done.returncode == 0, done.stdout + done.stderr
+    lines = done.stdout.strip().splitlines()
+    assert lines[0].startswith("demo: perception: the simulation stand-ins") and "HF_HUB_OFFLINE" in lines[0]
+    last = lines[-1]
+    assert last.startswith("demo: 'Go to the kitchen': stopped at (") and "m from the target" in last
+    assert last.endswith("no collision") and " after " in last
+    assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+@pytest.mark.zenoh
+def test_demo_fails_when_a_service_fails(tmp_path):
+    """Real models asked for on a machine without their weights: the scorer exits, the demo says so, status 1."""
+    done = demo("--perception", "models", "--out", str(tmp_path), timeout=180.0)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "a service failed: service " in done.stderr and ("clip" in done.stderr or "detic" in done.stderr)
+
+
+@pytest.mark.slow
+@pytest.mark.models
+def test_eval_runs_the_real_model_code_on_rendered_bands(capsys, tmp_path, tiny_clip, tiny_owlvit):
+    """``--perception models`` in-process: the scorers' real loaders and models (tiny random ones) on the pixels."""
+    clip = f"clip=--clip-model {tiny_clip.name} --clip-model-config {tiny_clip.config} --clip-pretrained {tiny_clip.checkpoint}"
+    code, out = run_eval(
+        capsys, "--scene", "basic", "--perception", "models", "--args", clip, "--args", f"detic=--owlvit-model {tiny_owlvit}",
+        "--modes", "all", "--trials", "1", "--tasks", "2", "--max-time-s", "2", "--out", str(tmp_path),
+    )  # fmt: skip
+    assert code == 0, out
+    (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert set(run) == SCHEMA and run["time_s"] <= 2.0 + 1e-6
+    assert "the real models" in (tmp_path / "results.md").read_text()
