@@ -284,6 +284,23 @@ class TokenSet:
             if len(self._members) != before:
                 self.version += 1
 
+    def resync(self, alive: Iterable[str], version: int) -> bool:
+        """Replace the members with ``alive`` (a liveliness query's answer) if nothing changed since ``version``.
+
+        The subscription alone can miss a token declared at the moment it was
+        declared (zenoh's routers answer the history and forward the new
+        declaration separately); a periodic query heals that. A change seen
+        by the subscription while the query was out wins: the answer is
+        dropped and the next round asks again.
+        """
+        with self._lock:
+            new = set(alive)
+            if self.version != version or new == self._members:
+                return False
+            self._members = new
+            self.version += 1
+            return True
+
     def close(self) -> None:
         if self._undeclare is not None:
             self._undeclare()

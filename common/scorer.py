@@ -49,6 +49,8 @@ from common.sectors import normalize, sector_yaws
 
 #: Exit status of a scorer whose model cannot be loaded (no weights offline, a missing file).
 EXIT_NO_MODEL = 2
+#: How often a scorer replica asks who else is alive, besides watching the liveliness tokens (s).
+RESYNC_S = 2.0
 
 
 class ModelUnavailable(RuntimeError):
@@ -187,9 +189,22 @@ class ReplicaShare:
 
         self.me = bus.keys.health(service, instance_id())
         self.tokens = bus.watch_tokens(bus.keys.replicas(service))
+        bus.spawn(self._resync(bus, bus.keys.replicas(service)))
         self._log = log
         self._seen_version = -1
         self._owner: dict[str, bool] = {}
+
+    async def _resync(self, bus: Bus, pattern: str) -> None:
+        """Every :data:`RESYNC_S`, ask who is alive: a token the subscription missed joins at the next round."""
+        while True:
+            await asyncio.sleep(RESYNC_S)
+            version = self.tokens.version
+            try:
+                alive = await bus.alive(pattern, timeout_s=min(1.0, RESYNC_S))
+            except Exception:  # no router right now: the next round asks again
+                continue
+            if self.tokens.resync(alive, version):
+                self._log.info("replicas resynchronised", extra={"fields": {"replicas": len(self.tokens.members | {self.me})}})
 
     @staticmethod
     def _rank(namespace: str, token: str) -> bytes:

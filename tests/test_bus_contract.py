@@ -123,6 +123,38 @@ async def test_watched_tokens_follow_appearances_and_losses(bus_pair):
     await wait_for(lambda: watched.members == frozenset(), 10.0, "both gone with their session")
 
 
+async def test_a_replica_share_heals_a_token_its_subscription_missed(bus_pair, monkeypatch):
+    """zenoh's router can miss a token declared just as a liveliness subscriber with history is declared:
+    the share's periodic query brings it back (and a vanished one out), so no robot waits on a replica forever."""
+    import logging
+
+    from common import scorer
+
+    monkeypatch.setattr(scorer, "RESYNC_S", 0.1)
+    a, b = bus_pair
+    a.declare_token(a.keys.health("clip", "r1"))
+    await wait_for_async(lambda: b.alive("health/**"), ["health/clip/r1"], 10.0)
+    share = scorer.ReplicaShare(b, "clip", logging.getLogger("test"))
+    await wait_for(lambda: "health/clip/r1" in share.tokens.members, 10.0, "r1 seen")
+    share.tokens._change("health/clip/r1", False)  # what a missed declaration leaves behind
+    share.tokens._change("health/clip/ghost", True)  # and a missed loss
+    await wait_for(lambda: share.tokens.members == {"health/clip/r1"}, 10.0, "membership healed by the query")
+
+
+def test_a_resync_never_overrides_a_change_seen_while_the_query_was_out():
+    from common.bus import TokenSet
+
+    tokens = TokenSet("health/clip/*")
+    tokens._change("health/clip/a", True)
+    v = tokens.version
+    tokens._change("health/clip/b", True)  # seen by the subscription after the query left
+    assert not tokens.resync(["health/clip/a"], v)
+    assert tokens.members == {"health/clip/a", "health/clip/b"}
+    assert tokens.resync(["health/clip/a"], tokens.version)
+    assert tokens.members == {"health/clip/a"}
+    assert not tokens.resync(["health/clip/a"], tokens.version), "no change, no new version"
+
+
 async def wait_for_async(query, expected, timeout):
     deadline = asyncio.get_running_loop().time() + timeout
     while True:
