@@ -62,6 +62,12 @@ def image(seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (H, W, 3), dtype=np.uint8)
 
 
+def smooth_image(seed: int = 0) -> np.ndarray:
+    """Noise averaged over 4x4 blocks: what JPEG (4:2:0 chroma) keeps, unlike per-pixel colour noise."""
+    small = np.random.default_rng(seed).integers(0, 256, (H // 4, W // 4, 3), dtype=np.uint8)
+    return np.repeat(np.repeat(small, 4, axis=0), 4, axis=1)
+
+
 async def send_until(pub, payload_of, got: Received, count: int = 1, timeout: float = 10.0) -> None:
     """Publish until ``count`` frames arrived (the first puts may precede the routed subscription)."""
     deadline = asyncio.get_running_loop().time() + timeout
@@ -80,7 +86,7 @@ async def send_until(pub, payload_of, got: Received, count: int = 1, timeout: fl
 @pytest.mark.parametrize("shm", [True, False], ids=["shared-memory", "network"])
 @pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "jpeg"])
 async def test_frame_round_trip_pixels_identical_and_a_view_of_the_received_buffer(shm, encoding):
-    img = image()
+    img = smooth_image() if encoding == "jpeg" else image()
     async with peers(publisher_shm=shm, subscriber_shm=shm) as (pub, sub):
         got = Received()
         sub.subscribe_latest(KEY, got.decode)
@@ -98,7 +104,7 @@ async def test_frame_round_trip_pixels_identical_and_a_view_of_the_received_buff
         assert (frame.width, frame.height, frame.encoding) == (W, H, encoding)
         rgb = frame.image()
         if encoding == "jpeg":
-            assert np.abs(rgb.astype(int) - img).mean() < 40  # lossy, and noise is JPEG's worst case
+            assert np.abs(rgb.astype(int) - img).mean() < 20  # lossy
         else:
             assert np.array_equal(rgb, img) and np.array_equal(frame.image("bgr"), img[:, :, ::-1])
             # No copy after receipt: the image is a view of the very bytes zenoh handed over.
