@@ -5,12 +5,24 @@ older one, a late or repeated older one is ignored. Each holder also answers
 queries on ``cmd/instruction``, so a process that starts after the operator
 spoke still gets the current instruction from any live holder (and
 ``reflexnav say`` learns the current id, to hand out a larger one).
+
+Every holder also asks the others again every :data:`REFETCH_S`, so one that
+missed an instruction catches up by itself: a GPU box partitioned for longer
+than zenoh's lease (its session closed, then reopened) or a message dropped
+under congestion would otherwise leave its scorers on the previous id, whose
+scores fusion ignores, until the operator speaks again.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+
 from common.bus import Bus, LatestSubscription, Received
 from common.messages import Instruction
+
+#: How often a holder asks the other holders for the current instruction (s); a newer one replaces its own.
+REFETCH_S = 1.0
 
 
 def _newer(old: Instruction, new: Instruction) -> bool:
@@ -20,13 +32,25 @@ def _newer(old: Instruction, new: Instruction) -> bool:
 class CurrentInstruction:
     """Subscribe to, fetch and serve the current instruction on ``bus``."""
 
-    def __init__(self, bus: Bus, key: str | None = None, *, serve: bool = True) -> None:
+    def __init__(
+        self, bus: Bus, key: str | None = None, *, serve: bool = True, refetch_s: float | None = REFETCH_S
+    ) -> None:
         self.key = key or bus.keys.cmd_instruction
         self.sub: LatestSubscription[Instruction] = bus.subscribe_latest(
             self.key, Instruction.decode, newer=_newer, fetch_current=True
         )
         if serve:
             bus.serve_latest(self.key, self.sub)
+        if refetch_s:
+            bus.spawn(self._refetch(bus, refetch_s))
+
+    async def _refetch(self, bus: Bus, period_s: float) -> None:
+        """Ask the holders again and again (see the module docstring); only a newer id is taken."""
+        while True:
+            await asyncio.sleep(period_s)
+            with contextlib.suppress(Exception):  # no router right now: the next round asks again
+                for key, payload in await bus.query_raw(self.key, timeout_s=min(1.0, period_s)):
+                    self.sub.offer(key, payload)
 
     def current(self, key: str | None = None) -> Instruction | None:
         """The newest instruction (on ``key`` when the subscription is a wildcard)."""

@@ -9,8 +9,12 @@ restarts picks them up even when no other holder is alive.
 
 Ctrl-C (SIGINT) or SIGTERM stops every service (SIGTERM, then SIGKILL after
 ``stop_timeout_s``); a service that dies on its own stops the rest, and the
-launcher exits non-zero. Children get SIGTERM from the kernel if the
-launcher itself dies (Linux ``PR_SET_PDEATHSIG``), so none is orphaned.
+launcher exits non-zero. The router stops last: after its children, and
+after any other service still connected to it has left (at most
+``ROUTER_DRAIN_S``), so a service manager that stops everything at once
+still gets the base's last zero to the robot. Children get SIGTERM from the
+kernel if the launcher itself dies (Linux ``PR_SET_PDEATHSIG``), so none is
+orphaned.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from dataclasses import dataclass, field
 
 from typing import Any
 
-from common.bus import Bus, ZenohBus
+from common.bus import Bus, TokenSet, ZenohBus
 from common.estop import LatchedEStop
 from common.instruction import CurrentInstruction
 from common.keys import Keys
@@ -41,6 +45,9 @@ KNOWN_SERVICES = SERVICES + ("sim",)
 DEFAULT_LISTEN = DEFAULT_ENDPOINT
 #: Bytes of a child's output relayed at a time; a longer line is relayed in pieces, never lost.
 PUMP_CHUNK = 64 * 1024
+#: Once told to stop (and its own children stopped), how long the router keeps routing while services are still
+#: connected to it, so that those stopping at the same moment get their last messages (the base's zero) through.
+ROUTER_DRAIN_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -251,8 +258,27 @@ async def up(plan: LaunchPlan, options: BusOptions | None = None, config: Any = 
         # Hold the latched state for late joiners, whoever else is alive.
         CurrentInstruction(bus)
         LatchedEStop(bus)
-        bus.declare_token(keys.health("launcher", instance_id()))
+        own = keys.health("launcher", instance_id())
+        bus.declare_token(own)
+        clients = bus.watch_tokens(keys.health_all)
         log.info("router up", extra={"fields": {"listen": plan.listen, "services": ",".join(plan.services)}})
-        return await Launcher(plan).run(bus, stop)
+        status = await Launcher(plan).run(bus, stop)
+        await _drain(clients, own, ROUTER_DRAIN_S)
+        return status
     finally:
         await bus.close()
+
+
+async def _drain(clients: TokenSet, own: str, timeout_s: float) -> None:
+    """Keep routing, at most ``timeout_s``, until no service is connected any more: the router stops last.
+
+    A service manager stops every process at once (``reflexnav router`` and the services beside it, or a
+    whole control group): the base's last zero goes through this router to the robot's bridge, so the
+    router waits for the services that are leaving before it closes.
+    """
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while clients.members - {own} and asyncio.get_running_loop().time() < deadline:
+        await asyncio.sleep(0.005)
+    left = sorted(t.split("/")[-2] for t in clients.members - {own})
+    if left:
+        log.info("router closing with services still connected", extra={"fields": {"services": ",".join(left)}})

@@ -12,7 +12,8 @@ and ``async def main(settings, bus)``; its ``__main__.py`` calls
 * shutdown on SIGINT/SIGTERM: ``main`` is cancelled (its ``finally`` blocks
   run, e.g. the base commanding zero), the session is closed, and if that
   takes longer than ``shutdown_timeout_s`` the process exits anyway, so it
-  never hangs.
+  never hangs; a second SIGINT exits at once, a repeated SIGTERM (a service
+  manager and the launcher both asking) does not cut the shutdown short.
 """
 
 from __future__ import annotations
@@ -104,8 +105,14 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
     stopping = threading.Event()
 
     def on_signal(signum: int) -> None:
-        if stopping.is_set():  # second signal: the user means it
-            os._exit(128 + signum)
+        if stopping.is_set():
+            # A second Ctrl-C: the user means it. A second SIGTERM is not: a service manager that signals
+            # every process of the service (systemd's control group) reaches a child of `reflexnav up` once
+            # itself and once through the launcher, and exiting then would skip the base's last zero.
+            # The shutdown under way goes on, bounded by the timer below.
+            if signum == signal.SIGINT:
+                os._exit(128 + signum)
+            return
         stopping.set()
         slog.info("stopping", extra={"fields": {"signal": signal.Signals(signum).name}})
         # Never hang at exit: whatever blocks shutdown, leave after the timeout.

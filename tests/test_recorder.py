@@ -1,4 +1,5 @@
-"""reflexnav record and replay over real zenoh: MCAP channels per key, schemas per type, the same messages at the same pace."""
+"""reflexnav record and replay over real zenoh: MCAP channels per key, schemas per type, the same messages at the same pace;
+``replay --restamp``."""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ from services.base.safety import Twist
 from services.recorder.mcapio import read, summary
 from tests.helpers import endpoint, free_port, router_bus
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
 TWIST_KEY = Ros1Codec().topic_key(TWIST, "/cmd_vel")
 
@@ -52,6 +52,8 @@ async def play(bus, stop: asyncio.Event) -> collections.Counter:
     return sent
 
 
+@pytest.mark.zenoh
+@pytest.mark.slow
 async def test_a_recording_round_trip_same_keys_counts_and_pace(tmp_path):
     port = free_port()
     out = tmp_path / "run.mcap"
@@ -91,3 +93,92 @@ async def test_a_recording_round_trip_same_keys_counts_and_pace(tmp_path):
     span_recorded = (recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9
     span_replayed = arrivals[-1][0] - arrivals[0][0]
     assert abs(span_replayed - span_recorded) <= 0.1 * span_recorded, (span_recorded, span_replayed)
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+async def test_a_simulator_run_round_trip_same_keys_counts_and_timing(tmp_path):
+    """The issue's check on a real run: the simulator behind the base bridge, recorded, replayed into a fresh router.
+
+    Same keys, same message count per key, and the timing within 10 %: the
+    whole span, and per key (at least 10 messages) its span and its median
+    gap between messages.
+    """
+    from tests.helpers import LineReader, Proc
+
+    port, port2 = free_port(), free_port()
+    out = tmp_path / "sim.mcap"
+    procs = []
+    try:
+        async with router_bus(port) as bus:
+            odom = bus.subscribe_latest(bus.keys.state_odom, lambda payload: payload)
+            procs = [Proc.service("sim", port, "--scene", "basic", "--encoding", "jpeg"), Proc.service("base", port, "--base", "ros1")]
+            readers = [LineReader(p) for p in procs]
+            deadline = time.monotonic() + 60.0
+            while odom.latest() is None:  # the simulator's odometry through the base bridge: both are up
+                assert all(p.alive() for p in procs), [r.text() for r in readers]
+                assert time.monotonic() < deadline, "no state/odom from the simulator through the base bridge"
+                await asyncio.sleep(0.1)
+            rc, text, err = await cli("record", "--out", str(out), "--duration-s", "4", "--connect", endpoint(port))
+    finally:
+        for p in procs:
+            p.stop()
+    assert rc == 0, err
+    assert "dropped 0" in text, text
+    recorded = list(read(out))
+    recorded_counts = collections.Counter(r.key for r in recorded)
+    for key in ("frames/equirect", "sim/truth", "sensors/scan", "state/odom"):
+        assert recorded_counts[key] >= 10, recorded_counts
+
+    arrivals: list[tuple[float, str]] = []
+    lock = threading.Lock()
+
+    def on_sample(key: str, payload: bytes) -> None:
+        with lock:
+            arrivals.append((time.monotonic(), key))
+
+    async with router_bus(port2) as bus2:
+        bus2.tap("**", on_sample)
+        rc, text, err = await cli("replay", str(out), "--connect", endpoint(port2))
+        await asyncio.sleep(0.3)
+    assert rc == 0, err
+    assert collections.Counter(key for _, key in arrivals) == recorded_counts
+
+    def within(replayed: float, original: float, what: str) -> None:
+        assert abs(replayed - original) <= 0.1 * original, (what, original, replayed)
+
+    within(arrivals[-1][0] - arrivals[0][0], (recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9, "the whole span")
+    for key, n in recorded_counts.items():
+        if n < 10:
+            continue
+        was = [r.log_time_ns / 1e9 for r in recorded if r.key == key]
+        now = [t for t, k in arrivals if k == key]
+        within(now[-1] - now[0], was[-1] - was[0], f"{key}: span")
+        within(float(np.median(np.diff(now))), float(np.median(np.diff(was))), f"{key}: median gap")
+
+
+def test_restamp_moves_the_stamps_and_keeps_everything_else():
+    """``replay --restamp``: frames keep their pixels and header fields, messages their other fields, ROS payloads all."""
+    from common.messages import FrameBuffer
+    from services.recorder.mcapio import restamp
+
+    def later(stamp: int) -> int:
+        return stamp + 10**18
+
+    image = np.random.default_rng(1).integers(0, 255, (50, 200, 3), dtype=np.uint8)
+    encoded = Frame.from_image(image, seq=7, stamp_ns=123, source="sim")  # header packed tight: rebuilt
+    buffer = FrameBuffer(200, 50)
+    buffer.pixels[:] = image
+    sealed = bytes(buffer.seal(seq=8, stamp_ns=456, source="camera"))  # header space to spare: in place
+    for payload, seq, stamp, source in ((encoded.encode(), 7, 123, "sim"), (sealed, 8, 456, "camera")):
+        frame = Frame.decode(restamp("robot1/frames/equirect", payload, later))
+        assert (frame.seq, frame.stamp_ns, frame.source) == (seq, stamp + 10**18, source)
+        assert np.array_equal(frame.image(), image)
+    scores = Scores("m", 3, 100, 200, 1, (1.0, -1.0), (0.1, 0.2), (0.1, 1.0))
+    assert Scores.decode(restamp("scores/clip", scores.encode(), later)) == Scores(
+        "m", 3, 100 + 10**18, 200 + 10**18, 1, (1.0, -1.0), (0.1, 0.2), (0.1, 1.0)
+    )
+    velocity = Velocity(0, 0.1, 0.0, 0.0, reason="track")  # an unset stamp stays unset
+    assert Velocity.decode(restamp("cmd/velocity", velocity.encode(), later)) == velocity
+    twist = Ros1Codec().encode_twist(Twist(0.1, 0.0, 0.0))
+    assert restamp(TWIST_KEY, twist, later) == twist

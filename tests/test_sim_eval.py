@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -145,6 +147,13 @@ def demo(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
+RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent))
+#: What the demo's Rerun view must hold: the band with its overlays, the bars, the decision, the room from above.
+DEMO_ENTITIES = ("/band", "/band/sectors", "/band/detections", "/sectors/a_clip", "/sectors/a_detic", "/sectors/e",
+                 "/robot/heading", "/plots/linear_mps", "/log/instruction", "/world/room", "/world/robot",
+                 "/world/trajectory")  # fmt: skip
+
+
 @pytest.mark.slow
 @pytest.mark.zenoh
 def test_demo_headless_on_the_shipped_scene(tmp_path):
@@ -156,6 +165,19 @@ def test_demo_headless_on_the_shipped_scene(tmp_path):
     assert last.startswith("demo: 'Go to the kitchen': stopped at (") and "m from the target" in last
     assert last.endswith("no collision") and " after " in last
     assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # --headless: the Rerun view (reflexnav view, its own process) saved beside the PNG, and rerun loads it back
+    rrd = tmp_path / "demo.rrd"
+    assert f"demo: wrote {rrd} (" in done.stdout, done.stdout
+    assert rrd.stat().st_size > 0
+    if RERUN is None:
+        pytest.skip("the rerun CLI is not installed (pip install 'reflexnav[view]'): demo.rrd written, not loaded back")
+    env = {"RERUN_ANALYTICS": "0", "HOME": str(tmp_path)}
+    verify = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60, env=env)
+    assert verify.returncode == 0 and "verified without error" in verify.stdout + verify.stderr, verify.stderr
+    printed = subprocess.run([RERUN, "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60, env=env)
+    assert printed.returncode == 0, printed.stderr
+    for entity in DEMO_ENTITIES:
+        assert f" {entity} " in printed.stdout, entity
 
 
 @pytest.mark.slow

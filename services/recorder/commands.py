@@ -1,7 +1,7 @@
 """``reflexnav record`` and ``reflexnav replay`` (registered as ``reflexnav.commands`` entry points).
 
     reflexnav record --out run.mcap [--keys PATTERN] [--duration-s N]
-    reflexnav replay run.mcap [--rate 1.0] [--keys PATTERN]
+    reflexnav replay run.mcap [--rate 1.0] [--keys PATTERN] [--restamp]
 
 Recording taps every key under the namespace (``--keys``, a zenoh key
 expression, default ``**``) without decoding anything; a writer thread puts
@@ -11,8 +11,14 @@ zenoh. It stops at ``--duration-s`` or Ctrl-C and prints what it wrote.
 
 Replay publishes the recorded payloads on their keys at the recorded pace
 (``--rate 2`` twice as fast), so a run on the real robot feeds the scorers
-and fusion at a desk; ``--keys frames/equirect`` replays the camera alone,
-for live scorers and fusion to decide again.
+and fusion at a desk; ``--keys frames/equirect --restamp`` replays the
+camera alone, for live scorers and fusion to decide again. ``--restamp``
+maps every message's stamps onto the replay's clock (the first message is
+stamped now, the rest keep their spacing, divided by ``--rate``): fusion
+uses a score only while its frame is fresh by its stamp (docs/design.md),
+so without it a recording replayed into fusion gives ``stale`` commands
+only. The ROS bridges' messages keep their own header stamps (a base
+bridge replayed into should read them with ``--stamp-from receive``).
 """
 
 from __future__ import annotations
@@ -139,14 +145,20 @@ def record_main(argv: Sequence[str], prog: str) -> int:
 
 
 # -- replay -------------------------------------------------------------------------------------
-async def replay(bus: ZenohBus, path: Path, pattern: str, rate: float) -> int:
+async def replay(bus: ZenohBus, path: Path, pattern: str, rate: float, restamp: bool = False) -> int:
     from services.recorder.mcapio import read
+    from services.recorder.mcapio import restamp as restamped
 
     counts: collections.Counter[str] = collections.Counter()
     async with bus:
         publishers: dict[str, object] = {}
         await asyncio.sleep(0.5)  # let subscribers' declarations reach us before the first message
         t0_wall, t0_log = time.monotonic(), None
+        t0_now = time.time_ns()
+
+        def shift(stamp_ns: int) -> int:  # the recording's wall clock onto ours (--restamp)
+            return t0_now + round((stamp_ns - t0_log) / rate)
+
         for item in read(path, pattern):
             if t0_log is None:
                 t0_log = item.log_time_ns
@@ -158,10 +170,11 @@ async def replay(bus: ZenohBus, path: Path, pattern: str, rate: float) -> int:
             if pub is None:
                 traffic = Traffic.CONTROL if item.key.endswith(CONTROL_SUFFIXES) else Traffic.DATA
                 pub = publishers[item.key] = bus.publisher(item.key, traffic)
-            pub.put(item.payload)  # type: ignore[attr-defined]
+            pub.put(restamped(item.key, item.payload, shift) if restamp else item.payload)  # type: ignore[attr-defined]
             counts[item.key] += 1
         await asyncio.sleep(0.2)  # let the last ones leave before the session closes
-    print(f"replayed {sum(counts.values())} messages on {len(counts)} keys from {path} at rate {rate}")
+    print(f"replayed {sum(counts.values())} messages on {len(counts)} keys from {path} at rate {rate}"
+          + (", restamped" if restamp else ""))  # fmt: skip
     return 0
 
 
@@ -169,6 +182,8 @@ def replay_main(argv: Sequence[str], prog: str) -> int:
     parser = Parser(prog=prog, description=__doc__)
     parser.add_argument("recording", type=Path, help="an MCAP file written by reflexnav record")
     parser.add_argument("--rate", type=_seconds, default=1.0, help="playback speed: 1 the recorded pace, 2 twice as fast")
+    parser.add_argument("--restamp", action="store_true",
+                        help="stamp the messages on this clock, as if recorded now (for replaying into fusion)")  # fmt: skip
     _common(parser)
     args = parser.parse_args(argv)
     if not args.recording.is_file():
@@ -180,7 +195,7 @@ def replay_main(argv: Sequence[str], prog: str) -> int:
     except Exception as exc:
         usage_error(prog, f"{args.recording}: not an MCAP recording ({type(exc).__name__}: {exc})")
     bus, pattern = _bus(parser, args)
-    return _run(replay(bus, args.recording, pattern, args.rate))
+    return _run(replay(bus, args.recording, pattern, args.rate, args.restamp))
 
 
 RECORD = Command("record", "write every key of a run (or --keys PATTERN) to an MCAP file", record_main)

@@ -18,12 +18,15 @@ the message's own ``stamp_ns`` when it has one.
 from __future__ import annotations
 
 import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import BinaryIO, Callable, Iterator
+
+import msgpack
 
 from common import keys as _keys
-from common.messages import MESSAGE_FOR_KEY, peek_header
+from common.messages import FRAME_MAGIC, MESSAGE_FOR_KEY, peek_header
 
 PROFILE = "reflexnav"
 _ROS1_KEY = re.compile(r"^([0-9a-f]+)/([0-9a-f]{32})/(.+)$")
@@ -144,3 +147,54 @@ def _ros1_definition(ros_type: str) -> bytes:
         return store.generate_msgdef(f"{pkg}/msg/{name}")[0].encode()
     except Exception:  # an unknown type, or no rosbags: the name still says what it is
         return b""
+
+
+_PREFIX = struct.Struct("<4sII")  # a frame's prefix (docs/design.md, "Frames on the wire")
+
+
+def restamp(key: str, payload: bytes, shift: Callable[[int], int]) -> bytes:
+    """``payload`` with every stamp (``stamp_ns``, ``frame_stamp_ns``) mapped through ``shift``.
+
+    For replaying a recording into live services as if it were happening
+    now (``reflexnav replay --restamp``): fusion takes a score only while its
+    frame is younger than ``stale_after_ms`` and stamped within
+    ``max_clock_skew_ms`` of its arrival, so a recording replayed with its
+    own stamps is all stale. A frame keeps its pixels byte for byte (only its
+    header is rewritten); a reflexnav msgpack message keeps every other field;
+    anything else (the ROS bridges' messages) is returned as it is. A stamp of
+    0 (unset) stays 0; a payload that does not parse is returned as it is.
+    """
+    if message_type(key) is None:
+        return payload
+    view = memoryview(payload)
+    if bytes(view[:4]) == FRAME_MAGIC:
+        try:
+            _magic, header_len, offset = _PREFIX.unpack_from(view)
+            header = msgpack.unpackb(view[_PREFIX.size : _PREFIX.size + header_len], raw=False)
+        except Exception:  # a frame that does not parse goes out as it came (its subscribers drop it)
+            return payload
+        if not isinstance(header, dict) or not _PREFIX.size + header_len <= offset <= len(view):
+            return payload
+        _shift_map(header, shift)
+        packed = msgpack.packb(header, use_bin_type=True)
+        if _PREFIX.size + len(packed) <= offset:  # in place: the pixels stay where they are
+            out = bytearray(view[:offset])
+            _PREFIX.pack_into(out, 0, FRAME_MAGIC, len(packed), offset)
+            out[_PREFIX.size : offset] = packed + bytes(offset - _PREFIX.size - len(packed))
+            return bytes(out) + bytes(view[offset:])
+        new_offset = _PREFIX.size + len(packed)
+        return _PREFIX.pack(FRAME_MAGIC, len(packed), new_offset) + packed + bytes(view[offset:])
+    try:
+        obj = msgpack.unpackb(payload, raw=False)
+    except Exception:  # not a msgpack map: not ours to touch
+        return payload
+    if not isinstance(obj, dict):
+        return payload
+    _shift_map(obj, shift)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _shift_map(obj: dict, shift: Callable[[int], int]) -> None:
+    for name, value in obj.items():
+        if isinstance(name, str) and name.endswith("stamp_ns") and isinstance(value, int) and value > 0:
+            obj[name] = max(0, int(shift(value)))

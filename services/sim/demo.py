@@ -13,8 +13,14 @@ until it has not moved for 2 s, collides, or ``--timeout-s`` passes. Each
 instruction ends with one line: where the robot stopped, how far from the
 target, after how long, whether it collided. ``DIR/trajectory.png`` shows
 the path (``--out``, default ``demo-out``); the services' logs are in
-``DIR/logs/``. Without ``--headless``, and with a display, a window follows
-the robot live.
+``DIR/logs/``. The run is also watched by ``reflexnav view`` (Rerun: the
+band with the sector boundaries and detections, a_clip, a_detic and e per
+sector, the chosen heading, the speeds, the room from above with the
+robot's trajectory; docs/view.md), its own process that skips to the
+newest messages when it lags: with a display (and without ``--headless``)
+it opens the Rerun viewer, otherwise it saves ``DIR/demo.rrd`` (open it
+later with ``rerun DIR/demo.rrd``). Without rerun-sdk there is no view,
+and the demo says so.
 
 ``--perception auto`` (the default) runs the real models (CLIP ViT-B-32,
 OWL-ViT) when their weights are present (in the Hugging Face cache, or the
@@ -30,9 +36,12 @@ reached), 1 when a service failed, 2 for a usage mistake.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import importlib.util
 import logging
 import math
 import os
+import signal
 import socket
 import sys
 import time
@@ -41,7 +50,7 @@ from typing import Any, Sequence
 from urllib.parse import urlparse
 
 from common.cliparse import Command, Parser, usage_error
-from common.launcher import DEFAULT_LISTEN, RouterUnavailable, parse_extra_args
+from common.launcher import DEFAULT_LISTEN, LaunchPlan, RouterUnavailable, parse_extra_args
 from common.settings import SettingsError
 from common.zconfig import BusConfigError, check_endpoint
 from services.sim.experiment import MODES, EndRule, Run, Setup, Step, StepResult, system_setup
@@ -227,40 +236,72 @@ def plot_trajectory(scene: Scene, results: Sequence[StepResult], path: Path, tit
     return path
 
 
-class LiveView:
-    """A matplotlib window following the robot (``--headless`` off and a display present)."""
+class DemoView:
+    """``reflexnav view`` as a child of the demo: the Rerun view of the run, opened or saved to ``save``.
 
-    def __init__(self, scene: Scene) -> None:
-        import matplotlib
-        from matplotlib import pyplot as plt
+    The very command (and drawing code, services.view) a user runs by hand,
+    as its own process and a zenoh client of the demo's router: its
+    subscriptions are latest-only, so when drawing lags it skips to the
+    newest messages and never holds the pipeline back; it runs at a lower
+    CPU priority (nice +10) so that on a busy machine the services get the
+    cores first. Its output goes to ``log_path``. A view that fails (no
+    viewer can be spawned, say) is reported in one line and the run goes
+    on: the view is never a reason to stop the robot or the demo.
+    """
 
-        from services.sim.report import _aspect, draw_scene
+    STOP_S = 30.0  # flushing a long recording to disk
 
-        if matplotlib.get_backend().lower() == "agg":
-            raise RuntimeError("matplotlib has no interactive backend here")
-        plt.ion()
-        self.plt = plt
-        self.fig, self.ax = plt.subplots(figsize=(7.0, 7.0 * _aspect(scene)))
-        draw_scene(self.ax, scene)
-        (self.path,) = self.ax.plot([], [], color="#d62728", lw=2.0, zorder=5)
-        (self.robot,) = self.ax.plot([], [], marker="o", ms=12, mfc="#d62728", mec="black", zorder=7, ls="none")
-        self.xs: list[float] = []
-        self.ys: list[float] = []
-        self._last = 0.0
-        self.plt.show(block=False)
+    def __init__(self, scene: str, endpoint: str, save: Path | None, log_path: Path) -> None:
+        self.cmd = [sys.executable, "-m", "common.cli", "view", "--scene", scene, "--connect", endpoint]
+        if save is not None:
+            self.cmd += ["--save", str(save)]
+        self.save = save
+        self.log_path = log_path
+        self.proc: asyncio.subprocess.Process | None = None
+        self._said = False
 
-    def __call__(self, truth: Any) -> None:
-        self.xs.append(truth.x_m)
-        self.ys.append(truth.y_m)
-        now = time.monotonic()
-        if now - self._last < 0.2:
-            return
-        self._last = now
-        self.path.set_data(self.xs, self.ys)
-        self.robot.set_data([truth.x_m], [truth.y_m])
-        self.ax.set_title(f"t = {truth.time_s:.1f} s" + ("  (collision)" if truth.collided else ""))
-        self.fig.canvas.draw_idle()
-        self.fig.canvas.flush_events()
+    async def start(self) -> None:
+        from services.sim.realtime import _die_with_parent
+
+        def child() -> None:  # between fork and exec
+            _die_with_parent()
+            with contextlib.suppress(OSError):
+                os.nice(10)
+
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as out:
+            self.proc = await asyncio.create_subprocess_exec(
+                *self.cmd, stdin=asyncio.subprocess.DEVNULL, stdout=out, stderr=asyncio.subprocess.STDOUT,
+                env=dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0"),
+                preexec_fn=child if sys.platform.startswith("linux") else None, start_new_session=True,
+            )  # fmt: skip
+
+    def check(self) -> None:
+        """Say once, between instructions, that the view has gone (the run goes on without it)."""
+        proc = self.proc
+        if proc is not None and proc.returncode is not None and not self._said:
+            self._said = True
+            print(f"demo: the Rerun view exited with status {proc.returncode}; going on without it (see {self.log_path})", flush=True)
+
+    async def stop(self) -> int | None:
+        """End the view (SIGTERM: it flushes what it drew) and return its exit status (None: it never started)."""
+        proc = self.proc
+        if proc is None:
+            return None
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGTERM)
+            try:
+                await asyncio.wait_for(proc.wait(), self.STOP_S)
+            except TimeoutError:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.kill()
+                await proc.wait()
+        return proc.returncode
+
+
+def rerun_installed() -> bool:
+    return importlib.util.find_spec("rerun") is not None
 
 
 def _display() -> bool:
@@ -268,31 +309,54 @@ def _display() -> bool:
 
 
 async def drive(setup: Setup, steps: list[Step], *, listen: str, out: Path, timeout_s: float, startup_s: float,
-                mode: str, live: Any = None) -> list[StepResult]:  # fmt: skip
+                mode: str, view: DemoView | None = None) -> list[StepResult]:  # fmt: skip
     from services.sim.realtime import RealtimeSystem
 
     rule = EndRule(max_time_s=timeout_s)
     async with RealtimeSystem(setup, listen=listen, log_dir=out / "logs", rule=rule, startup_timeout_s=startup_s) as rt:
-        rt.on_truth = live
-        print(
-            f"demo: starting the simulator, clip, detic, fusion and base on {listen} (logs in {out / 'logs'})",
-            flush=True,
-        )
-        await rt.start_services()
-        await rt.start_sim(0)
-        print("demo: loading the scorers, the e-stop holds the robot meanwhile", flush=True)
-        took = await rt.warm_up(steps[0].instruction)
-        print(f"demo: scorers ready after {took:.1f} s; driving", flush=True)
-        results = []
-        run = Run(mode, 0, 0, tuple(steps))
-        for index, step in enumerate(steps):
-            print(f"demo: instruction {index + 1}/{len(steps)}: {step.instruction!r}", flush=True)
-            result = await rt.step(step, run, index)
-            results.append(result)
-            print(f"demo: step {index + 1} ended ({result.end}) after {result.time_s:.1f} s", flush=True)
-            if result.collided:
-                break
-        return results
+        try:
+            if view is not None:
+                await view.start()  # first, so that it sees the run from its start
+            return await _drive(rt, steps, listen=listen, out=out, mode=mode, view=view)
+        finally:
+            if view is not None:
+                _report_view(view, await view.stop())
+
+
+def _report_view(view: DemoView, status: int | None) -> None:
+    if view.save is None:
+        if status not in (0, -signal.SIGTERM, None) and not view._said:
+            print(f"demo: the Rerun view exited with status {status} (see {view.log_path})", flush=True)
+        return
+    if status == 0 and view.save.is_file():
+        size = view.save.stat().st_size / 1e6
+        print(f"demo: wrote {view.save} ({size:.1f} MB; open it with `rerun {view.save}`)", flush=True)
+    else:
+        print(f"demo: the Rerun view exited with status {status}: no {view.save} (see {view.log_path})", flush=True)
+
+
+async def _drive(rt: Any, steps: list[Step], *, listen: str, out: Path, mode: str, view: DemoView | None) -> list[StepResult]:
+    print(
+        f"demo: starting the simulator, clip, detic, fusion and base on {listen} (logs in {out / 'logs'})",
+        flush=True,
+    )
+    await rt.start_services()
+    await rt.start_sim(0)
+    print("demo: loading the scorers, the e-stop holds the robot meanwhile", flush=True)
+    took = await rt.warm_up(steps[0].instruction)
+    print(f"demo: scorers ready after {took:.1f} s; driving", flush=True)
+    results = []
+    run = Run(mode, 0, 0, tuple(steps))
+    for index, step in enumerate(steps):
+        print(f"demo: instruction {index + 1}/{len(steps)}: {step.instruction!r}", flush=True)
+        result = await rt.step(step, run, index)
+        results.append(result)
+        print(f"demo: step {index + 1} ended ({result.end}) after {result.time_s:.1f} s", flush=True)
+        if result.collided:
+            break
+        if view is not None:
+            view.check()
+    return results
 
 
 def build_parser(prog: str) -> Parser:
@@ -305,7 +369,7 @@ def build_parser(prog: str) -> Parser:
     p.add_argument("--perception", choices=("auto", "oracle", "models"), default="auto",
                    help="auto (default): the real models when their weights are present or downloadable, else the stand-ins")  # fmt: skip
     p.add_argument("--mode", choices=MODES, default="all", help="fusion mode (default: all)")
-    p.add_argument("--headless", action="store_true", help="no live window (the PNG is written either way)")
+    p.add_argument("--headless", action="store_true", help="no viewer window: save the Rerun view to DIR/demo.rrd (the PNG is written either way)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"where trajectory.png and the logs go (default: {DEFAULT_OUT})")
     p.add_argument("--timeout-s", type=float, default=60.0, help="longest drive per instruction, s (default: 60)")
     p.add_argument("--listen", default=DEFAULT_LISTEN, help=f"the router's endpoint (default: {DEFAULT_LISTEN})")
@@ -340,22 +404,26 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
     setup = system_setup(a.scene, perception=perception, extra=extra)
     steps = steps_for(scene, a.instruction)
     out = Path(a.out)
-    live = None
-    if not a.headless:
-        if _display():
-            try:
-                live = LiveView(scene)
-            except Exception as exc:  # no GUI toolkit: the PNG still comes
-                print(f"demo: no live window ({exc}); running headless", flush=True)
-        else:
-            print("demo: no display: running headless (the PNG is written either way)", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    view = None
+    endpoint = LaunchPlan(listen=a.listen, services=()).child_endpoint
+    if not rerun_installed():
+        print("demo: no view: rerun-sdk is not installed (pip install 'reflexnav[view]'); the PNG is written either way", flush=True)
+    elif not a.headless and _display():
+        print("demo: opening the Rerun view (reflexnav view)", flush=True)
+        view = DemoView(a.scene, endpoint, None, out / "logs" / "view.log")
+    else:
+        why = "" if a.headless else " (no display)"
+        print(f"demo: saving the Rerun view to {out / 'demo.rrd'}{why}; the PNG is written either way", flush=True)
+        (out / "demo.rrd").unlink(missing_ok=True)
+        view = DemoView(a.scene, endpoint, out / "demo.rrd", out / "logs" / "view.log")
     from services.sim.realtime import ServiceFailed
 
     t0 = time.monotonic()
     try:
         results = asyncio.run(
             drive(setup, steps, listen=a.listen, out=out, timeout_s=a.timeout_s, startup_s=STARTUP_S[perception],
-                  mode=a.mode, live=live)  # fmt: skip
+                  mode=a.mode, view=view)  # fmt: skip
         )
     except RouterUnavailable as exc:
         print(f"{prog}: {exc}", file=sys.stderr)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import shutil
 import signal
 import sys
 import time
@@ -65,6 +66,7 @@ async def view(bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None) ->
 
     async def pump(name: str, sub: Any, draw: Callable[[Any], None]) -> None:
         consumed[name] = 0
+        reported = 0
         async for got in sub:
             try:
                 draw(got.msg)
@@ -72,7 +74,8 @@ async def view(bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None) ->
                 log.warning("could not draw", extra={"fields": {"key": got.key, "error": f"{type(exc).__name__}: {exc}"}})
             consumed[name] += 1
             skipped = sub.received - consumed[name]
-            if skipped > 0:
+            if skipped > reported:  # it skipped more since the last time it said so
+                reported = skipped
                 drops.warning(name, "the viewer lags: it skipped to the newest messages", key=name, skipped=skipped)
             await asyncio.sleep(0)
 
@@ -129,12 +132,19 @@ def main(argv: Sequence[str], prog: str) -> int:
         usage_error(prog, "needs rerun-sdk: pip install 'reflexnav[view]'")
     setup_logging(level)
     init_zenoh_log()
+    from services.view.viewer import blueprint
+
     rec = rr.RecordingStream("reflexnav", recording_id=f"reflexnav-{int(time.time())}")
     if save is not None:
-        rec.save(str(save))
+        rec.save(str(save), default_blueprint=blueprint())
         print(f"saving the view to {save}", file=sys.stderr)
     else:
-        rec.spawn()
+        # The viewer is the ``rerun`` executable rerun-sdk installs beside this Python; Rerun looks for it
+        # in PATH only, which need not hold the virtual environment's bin (``.venv/bin/reflexnav view``).
+        here = str(Path(sys.executable).parent)
+        if shutil.which("rerun") is None and shutil.which("rerun", path=here):
+            os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
+        rec.spawn(default_blueprint=blueprint())
     bus = ZenohBus(config, keys=Keys(options.namespace), describe=options.describe(), shm=options.shm)
     try:
         return _run(view(bus, rec, scene, args.duration_s))
