@@ -7,8 +7,10 @@ three flags are validated and documented once:
   ``cuda``, ``cuda:N`` or ``mps``;
 * ``threads``: CPU threads torch may use (0 = torch's default);
 * ``precision``: ``auto`` (fp16 on CUDA, fp32 elsewhere), ``fp32``, ``fp16``
-  (CUDA only), ``bf16``. A backend that cannot run the asked precision
-  says so when it loads.
+  (CUDA only), ``bf16``, ``int8`` (CPU only: dynamic int8 quantisation of the
+  image tower's weights, activations quantised per batch, the same meaning in
+  every runtime). A backend that cannot run the asked precision says so when
+  it loads.
 
 torch is imported by the resolving functions only, so settings and
 ``--help`` stay light.
@@ -23,20 +25,24 @@ from typing import Any
 from common.settings import Settings, SettingsError, setting
 
 DEVICE_PATTERN = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
-PRECISIONS = ("auto", "fp32", "fp16", "bf16")
+PRECISIONS = ("auto", "fp32", "fp16", "bf16", "int8")
 
 
 @dataclass(frozen=True)
 class RuntimeSettings(Settings):
     device: str = setting("auto", "torch device: auto (CUDA if present), cpu, cuda, cuda:N or mps")
     threads: int = setting(0, "CPU threads torch may use (0 = torch's default)", min=0, max=1024)
-    precision: str = setting("auto", "model precision: auto = fp16 on CUDA, fp32 elsewhere", choices=PRECISIONS)
+    precision: str = setting(
+        "auto", "model precision: auto = fp16 on CUDA, fp32 elsewhere; int8 = dynamic int8 weights (CPU)", choices=PRECISIONS
+    )
 
     def check(self) -> None:
         if not DEVICE_PATTERN.match(self.device):
             raise SettingsError(f"device: {self.device!r} is not one of auto, cpu, mps, cuda, cuda:N")
         if self.precision == "fp16" and self.device in ("cpu", "mps"):
             raise SettingsError(f"precision: fp16 needs a CUDA device, not {self.device} (use fp32 or bf16)")
+        if self.precision == "int8" and self.device not in ("auto", "cpu"):
+            raise SettingsError(f"precision: int8 runs on the CPU, not {self.device} (use --device cpu, or fp16 on CUDA)")
 
 
 def resolve_device(device: str) -> str:
@@ -51,7 +57,7 @@ def resolve_device(device: str) -> str:
 
 
 def resolve_precision(precision: str, device: str) -> str:
-    """``auto`` → ``fp16`` on a CUDA device, ``fp32`` elsewhere; ValueError for fp16 off CUDA."""
+    """``auto`` → ``fp16`` on a CUDA device, ``fp32`` elsewhere; ValueError for fp16 off CUDA, int8 off the CPU."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
     cuda = device.startswith("cuda")
@@ -59,13 +65,17 @@ def resolve_precision(precision: str, device: str) -> str:
         return "fp16" if cuda else "fp32"
     if precision == "fp16" and not cuda:
         raise ValueError(f"precision fp16 needs a CUDA device, not {device} (use fp32 or bf16)")
+    if precision == "int8" and device != "cpu":
+        raise ValueError(f"precision int8 runs on the CPU, not {device} (use --device cpu, or fp16 on CUDA)")
     return precision
 
 
 def torch_dtype(precision: str) -> Any:
-    """The torch dtype of a resolved precision."""
+    """The torch dtype of a resolved precision (int8 has none: it quantises weights, activations stay float32)."""
     import torch
 
+    if precision == "int8":
+        raise ValueError("precision int8 is dynamic quantisation of the weights, not a torch dtype")
     return {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}[precision]
 
 

@@ -318,10 +318,18 @@ def _flag_parser(
             raise argparse.ArgumentTypeError(f"{raw!r} is not {_describe_kind(kind, choices)}") from None
         if choices is not None and value not in choices:
             raise argparse.ArgumentTypeError(f"{raw!r} is not {_describe_kind(kind, choices)}")
+        _refuse_spelled_sentinel(raw, value, words)
         return value
 
     parse.__name__ = _describe_kind(kind, None)  # argparse names the type in some messages
     return parse
+
+
+def _refuse_spelled_sentinel(raw: str, value: Any, words: Mapping[str, Any]) -> None:
+    """A special value is spelled as its word (``auto``), never as the number that stands for it."""
+    for word, special in words.items():
+        if value == special and not isinstance(value, bool):
+            raise argparse.ArgumentTypeError(f"{raw!r} is out of range; for the special value write {word!r}")
 
 
 def _parse_env(
@@ -336,6 +344,10 @@ def _parse_env(
         raise SettingsError(f"environment variable {var}={raw!r}: expected {what}") from None
     if choices is not None and value not in choices:
         raise SettingsError(f"environment variable {var}={raw!r}: expected {_describe_kind(kind, choices)}")
+    try:
+        _refuse_spelled_sentinel(raw, value, words or {})
+    except argparse.ArgumentTypeError as exc:
+        raise SettingsError(f"environment variable {var}: {exc}") from None
     return value
 
 

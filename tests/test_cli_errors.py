@@ -51,6 +51,11 @@ CASES = {
     "say zenoh config": (CLI + ["say", "--zenoh-config", "/nothere.json5", "hello"], {}, ["--zenoh-config"]),
     "detic backend flag": ([PY, "-m", "services.detic", "--detic-weights", "x.pth"], {}, ["--detic-weights", "--detector detic"]),
     "fusion drive": ([PY, "-m", "services.fusion", "--drive", "tank"], {}, ["--drive", "diff", "omni"]),
+    "clip n-split 0": ([PY, "-m", "services.clip", "--n-split", "0"], {}, ["--n-split", "'auto'"]),
+    "clip n-split env 0": ([PY, "-m", "services.clip"], {"REFLEXNAV_CLIP_N_SPLIT": "0"}, ["REFLEXNAV_CLIP_N_SPLIT", "'auto'"]),
+    "clip onnxruntime on cuda": (
+        [PY, "-m", "services.clip", "--runtime", "onnxruntime", "--device", "cuda"], {}, ["runtime", "onnxruntime", "CPU"]
+    ),
 }
 
 

@@ -216,7 +216,7 @@ def test_settings_defaults_are_the_papers():
 @pytest.mark.parametrize(
     "changes, field",
     [
-        ({"n_split": 0}, "n_split"),
+        ({"n_split": -1}, "n_split"),
         ({"overlap": 0.6, "n_split": 1}, "overlap"),
         ({"fit": "centre"}, "fit"),
         ({"device": "gpu"}, "device"),

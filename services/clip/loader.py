@@ -68,22 +68,30 @@ class LoadedClip:
     device: Any  # torch.device
     dtype: Any  # torch dtype of the encoder's input
     context_length: int
+    #: What --clip-pretrained resolved to (where an ONNX export of these weights is cached).
+    source: WeightsSource | None = None
 
 
 def resolve_device(device: str, precision: str) -> tuple[Any, Any, str]:
-    """(torch.device, input dtype, open_clip precision) for ``--device``/``--precision`` (common.runtime)."""
+    """(torch.device, input dtype, open_clip precision) for ``--device``/``--precision`` (common.runtime).
+
+    ``int8`` loads fp32 on the CPU (``auto`` picks the CPU for it): the image
+    tower is quantised afterwards (:mod:`services.clip.runtimes`).
+    """
     import torch
 
     from common.runtime import resolve_device as pick_device
     from common.runtime import resolve_precision, torch_dtype
 
-    dev = torch.device(pick_device(device))
+    dev = torch.device("cpu" if precision == "int8" and device == "auto" else pick_device(device))
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ModelLoadError(f"device {device}: CUDA is not available here (use --device cpu or auto)")
     try:
         precision = resolve_precision(precision, str(dev))
     except ValueError as exc:
         raise ModelLoadError(str(exc)) from None
+    if precision == "int8":
+        return dev, torch.float32, "fp32"
     return dev, torch_dtype(precision), precision
 
 
@@ -179,21 +187,50 @@ def load_open_clip(
         device=dev,
         dtype=dtype,
         context_length=context_length,
+        source=source,
     )
 
 
 def build(config: OpenClipConfig, context: ClipContext) -> Any:
-    """The ``open_clip`` entry of :data:`services.clip.backend.CLIP_BACKENDS`: a warmed-up ClipSectorModel."""
+    """The ``open_clip`` entry of :data:`services.clip.backend.CLIP_BACKENDS`: a warmed-up ClipSectorModel.
+
+    The context's ``runtime`` (``torch`` when it has none) and ``precision``
+    choose where the image tower runs (:mod:`services.clip.runtimes`): int8,
+    and every precision of ONNX Runtime, start from the fp32 weights on the
+    CPU, which the agreement guard compares them with.
+    """
+    from services.clip.runtimes import RUNTIMES
+
+    runtime = getattr(context, "runtime", "torch")
+    if runtime not in RUNTIMES:
+        raise ModelLoadError(f"--runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    device, precision = context.device, context.precision
+    if runtime == "onnxruntime":
+        if device not in ("auto", "cpu"):
+            raise ModelLoadError(f"--runtime onnxruntime runs on the CPU, not {device}: use --device cpu, or --runtime torch on CUDA")
+        if precision not in ("auto", "fp32", "int8"):
+            raise ModelLoadError(f"--runtime onnxruntime runs fp32 or int8, not {precision}: use --runtime torch for {precision}")
+        device, precision = "cpu", "fp32" if precision == "auto" else precision
     loaded = load_open_clip(
         config.model,
         config.pretrained,
         model_config=config.model_config,
         cache_dir=config.cache_dir,
-        device=context.device,
-        precision=context.precision,
+        device=device,
+        precision="fp32" if runtime == "onnxruntime" else precision,
     )
     from services.clip.model import ClipSectorModel
 
     model = ClipSectorModel.from_loaded(loaded, n_split=context.n_split, overlap=context.overlap, fit=context.fit)
+    if runtime == "onnxruntime" or precision == "int8":
+        import torch
+
+        from services.clip.runtimes import attach_image_tower
+
+        source = loaded.source or resolve_weights(config.pretrained, config.model)
+        arch = Path(source.value).name if source.kind == "folder" else config.model
+        attach_image_tower(
+            model, runtime=runtime, precision=precision, source=source, arch=arch, threads=torch.get_num_threads()
+        )
     model.warm_up()
     return model

@@ -12,7 +12,9 @@ Implements :class:`common.scorer.SectorModel` over an open_clip model:
   the image encoder as **one batch**; pixel normalisation (the model's own
   mean/std) happens on the device. On CUDA the encoders run in half precision
   (open_clip's ``fp16``: weights in fp16, LayerNorm in fp32); cosines are
-  taken in float32.
+  taken in float32. The image tower may run elsewhere
+  (:meth:`ClipSectorModel.use_image_encoder`: ONNX Runtime, int8; see
+  :mod:`services.clip.runtimes`); the text tower is always open_clip's.
 
 Build one with :func:`services.clip.loader.load_open_clip` and
 :meth:`ClipSectorModel.from_loaded`.
@@ -20,16 +22,21 @@ Build one with :func:`services.clip.loader.load_open_clip` and
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import statistics
+import time
 from collections import OrderedDict
-from typing import Any, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from common.scorer import SectorResult
-from services.clip.crops import FIT_MODES, fit_bands
+from common.sectors import crop_sectors
+from services.clip.crops import FIT_MODES, fit_bands, fit_crop
 
 log = logging.getLogger("clip.model")
 
@@ -76,6 +83,14 @@ class ClipSectorModel:
         self._text: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._current: torch.Tensor | None = None
         self._buffers: dict[int, np.ndarray] = {}
+        workers = min(8, torch.get_num_threads())
+        self._fit_pool = ThreadPoolExecutor(workers, thread_name_prefix="clip-fit") if workers > 1 else None
+        #: The image tower when it is not ``model.encode_image`` (ONNX Runtime): fitted uint8 crops -> (M, D).
+        self.image_encoder: Callable[[np.ndarray], torch.Tensor] | None = None
+        self.runtime = "torch"
+        self.precision = {torch.float16: "fp16", torch.bfloat16: "bf16"}.get(dtype, "fp32")
+        #: What the runtime reported at start (int8 agreement cosine, ONNX cache), for the start-up log.
+        self.runtime_details: dict[str, Any] = {}
 
     @classmethod
     def from_loaded(cls, loaded: Any, *, n_split: int, overlap: float, fit: str = "squash") -> ClipSectorModel:
@@ -92,14 +107,36 @@ class ClipSectorModel:
             context_length=loaded.context_length,
         )
 
-    def describe(self) -> dict[str, str]:
+    def describe(self) -> dict[str, Any]:
         """Where and how it runs, for the service's start-up log line."""
         return {
             "device": str(self.device),
+            "runtime": self.runtime,
+            "precision": self.precision,
             "dtype": str(self.dtype).removeprefix("torch."),
             "input": "x".join(map(str, self.input_hw)),
             "fit": self.fit,
+            **self.runtime_details,
         }
+
+    def use_image_encoder(
+        self,
+        encoder: Callable[[np.ndarray], torch.Tensor] | None,
+        *,
+        runtime: str,
+        precision: str,
+        details: dict[str, Any] | None = None,
+    ) -> None:
+        """Run the image tower through ``encoder`` (None: ``model.encode_image``, e.g. after quantising it).
+
+        ``encoder`` takes fitted uint8 crops (M, H, W, 3), as :meth:`fit_crops`
+        gives them, normalises them itself, and returns the unnormalised
+        (M, D) float32 embeddings.
+        """
+        self.image_encoder = encoder
+        self.runtime = runtime
+        self.precision = precision
+        self.runtime_details = dict(details or {})
 
     # -- text ----------------------------------------------------------------------------
     def prepare(self, text: str) -> None:
@@ -148,7 +185,18 @@ class ClipSectorModel:
             else:
                 buf = np.empty(shape, dtype=np.uint8)
             self._buffers = {count: buf}  # keep one: the batch size rarely changes
-        return fit_bands(bands, self.n_split, self.overlap, self.input_hw, self.fit, self.fill_rgb, out=buf)
+        usable = all(b.ndim == 3 and b.shape[2] == 3 and b.dtype == np.uint8 and b.shape[1] >= self.n_split for b in bands)
+        if self._fit_pool is None or count < 2 or not usable:  # (fit_bands raises the error for a band it refuses)
+            return fit_bands(bands, self.n_split, self.overlap, self.input_hw, self.fit, self.fill_rgb, out=buf)
+        # OpenCV's resize releases the GIL: the crops of a frame are fitted on the CPU threads side by side
+        # (10.3 -> 7.4 ms for the 8 crops of a 2000 x 500 band on two cores).
+        crops = [c for band in bands for c in crop_sectors(band, self.n_split, self.overlap, copy=False)]
+        list(self._fit_pool.map(lambda k: fit_crop(crops[k], self.input_hw, self.fit, self.fill_rgb, buf[k]), range(count)))
+        return buf
+
+    def normalisation(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(scale, shift), each (1, 3, 1, 1) float32: the encoder input is ``pixel * scale - shift`` per channel."""
+        return self._scale, self._shift
 
     def to_input(self, pixels: np.ndarray) -> torch.Tensor:
         """uint8 NHWC crops to the normalised NCHW encoder input, on the device, in the model's dtype."""
@@ -159,10 +207,15 @@ class ClipSectorModel:
     @torch.inference_mode()
     def embed_crops(self, pixels: np.ndarray, batch_size: int | None = None) -> torch.Tensor:
         """Unit image embeddings (M, D) float32 of fitted crops; ``batch_size`` None = one pass."""
-        x = self.to_input(pixels)
-        step = batch_size or len(x)
-        feats = torch.cat([self.model.encode_image(x[i : i + step]).float() for i in range(0, len(x), step)])
+        step = batch_size or len(pixels)
+        feats = torch.cat([self.encode_pixels(pixels[i : i + step]).float() for i in range(0, len(pixels), step)])
         return F.normalize(feats, dim=-1)
+
+    def encode_pixels(self, pixels: np.ndarray) -> torch.Tensor:
+        """The image tower on fitted uint8 crops: (M, D) unnormalised embeddings, in whatever runtime it runs."""
+        if self.image_encoder is not None:
+            return self.image_encoder(pixels)
+        return self.model.encode_image(self.to_input(pixels))
 
     def similarities(self, pixels: np.ndarray, batch_size: int | None = None) -> np.ndarray:
         """Cosine of each fitted crop with the prepared instruction, float64 (M,)."""
@@ -179,11 +232,33 @@ class ClipSectorModel:
 
     def warm_up(self) -> None:
         """One throw-away pass, so the first real frame does not pay for lazy initialisation."""
+        with self._throw_away_instruction():
+            self.score([np.zeros((max(self.input_hw[0], 8), self.n_split * 8, 3), dtype=np.uint8)])
+
+    def time_score(self, n_split: int, band: np.ndarray | None = None, repeats: int = 3) -> float:
+        """Median seconds of :meth:`score` on one ``band`` (default: a 2000 x 500 one) at ``n_split`` sectors,
+        after one warm-up call; leaves the model at ``n_split``."""
+        if band is None:
+            band = np.random.default_rng(0).integers(0, 256, (500, 2000, 3), dtype=np.uint8)
+        self.n_split = n_split
+        times = []
+        with self._throw_away_instruction():
+            self.score([band])
+            for _ in range(max(1, repeats)):
+                t0 = time.perf_counter()
+                self.score([band])
+                times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    @contextlib.contextmanager
+    def _throw_away_instruction(self) -> Iterator[None]:
         previous = self._current
         self.prepare("warm-up")
-        self.score([np.zeros((max(self.input_hw[0], 8), self.n_split * 8, 3), dtype=np.uint8)])
-        self._text.pop("warm-up", None)
-        self._current = previous
+        try:
+            yield
+        finally:
+            self._text.pop("warm-up", None)
+            self._current = previous
 
 
 def _preprocess_cfg(model: Any) -> dict[str, Any]:

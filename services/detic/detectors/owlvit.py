@@ -218,6 +218,8 @@ def build(config: OwlVitConfig, context: DetectorContext) -> OwlVitDetector:
     """The ``owlvit`` entry of :data:`services.detic.detectors.DETECTORS`."""
     from common.runtime import resolve_precision, torch_dtype
 
+    if context.precision == "int8":
+        raise ModelUnavailable("the owlvit detector has no int8 path: use --precision auto, fp32, bf16 or fp16 (CUDA)")
     try:
         precision = resolve_precision(context.precision, context.device)
     except ValueError as exc:
