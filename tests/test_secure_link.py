@@ -370,17 +370,23 @@ async def test_two_sessions_exchange_over_mtls_and_the_router_caps_size(certs: C
             assert time.monotonic() - t1 < 10.0, "the 13.5 MB fisheye frame never arrived"
         assert seen_by_operator[-1] == (camera.keys.frames_fisheye, len(raw_fisheye))
 
-        # 200 MB: dropped by the router. The marker after it arrives, and nothing else before it.
+        # 200 MB: never delivered (zenoh drops it in the sender's queue or the router refuses it). Markers
+        # after it arrive, and nothing else: a marker put while the sender's queue still holds the big
+        # one's fragments may be dropped with it (data traffic drops under congestion), so put them until one arrives.
         got.clear()
         t2 = time.monotonic()
         frames.put(bytes(200_000_000))
         marker = bytes(1000)
-        frames.put(marker)
-        await wait_for(lambda: bool(got), 10.0, "the marker after the oversize frame")
+        while not got:
+            frames.put(marker)
+            await asyncio.sleep(0.1)
+            assert time.monotonic() - t2 < 10.0, "no marker arrived after the oversize frame"
         figures["200 MB put, then marker delivered (s)"] = time.monotonic() - t2
-        assert got == [(camera.keys.frames_equirect, len(marker))], got
+        await asyncio.sleep(0.3)  # whatever else was on its way
+        assert set(got) == {(camera.keys.frames_equirect, len(marker))}, got
+        n_markers = len(got)
         frames.put(band)  # the camera's link is still up, and full-size bands still pass
-        await wait_for(lambda: len(got) == 2, 10.0, "a band after the oversize frame")
+        await wait_for(lambda: len(got) > n_markers, 10.0, "a band after the oversize frame")
         assert got[-1][1] == len(band)
         assert camera.session.info.routers_zid()
     print("\nexchange:", {k: round(v, 3) for k, v in figures.items()})
