@@ -137,6 +137,10 @@ def _floats_check(max_len: int, lo: float = -1e12, hi: float = 1e12, allow_inf: 
                 i = int(np.flatnonzero(~ok)[0])
                 raise _fail(f"{name}[{i}]", f"invalid value {arr[i]} (finite in [{lo}, {hi}] required)")
             return tuple(arr.tolist())
+        # The common case, plain floats in range, without naming every item (NaN and inf fail the comparison
+        # and take the named path below, which says what is wrong and where).
+        if all(type(v) is float and lo <= v <= hi for v in x):
+            return tuple(x)
         return tuple(_float_value(f"{name}[{i}]", v, lo, hi, allow_inf) for i, v in enumerate(x))
 
     return check
@@ -145,6 +149,8 @@ def _floats_check(max_len: int, lo: float = -1e12, hi: float = 1e12, allow_inf: 
 def _strs_check(max_len: int, item_len: int) -> Check:
     def check(name: str, x: Any) -> tuple[str, ...]:
         x = _seq(name, x, max_len)
+        if all(type(v) is str and len(v) <= item_len for v in x):
+            return tuple(x)
         return tuple(_str_value(f"{name}[{i}]", v, item_len, None) for i, v in enumerate(x))
 
     return check
@@ -175,6 +181,20 @@ STAMP = _int_check(0, MAX_STAMP_NS)
 SEQ = _int_check(0, MAX_SEQ)
 
 
+_FIELDS: dict[type, tuple[tuple[str, Check, bool], ...]] = {}
+
+
+def _fields_of(cls: type) -> tuple[tuple[str, Check, bool], ...]:
+    """(name, check, required) of a message class's fields, worked out once per class."""
+    got = _FIELDS.get(cls)
+    if got is None:
+        got = _FIELDS[cls] = tuple(
+            (f.name, f.metadata["check"], f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+            for f in dataclasses.fields(cls)
+        )
+    return got
+
+
 class Message:
     """Base of every bus message: validation, msgpack encode and decode."""
 
@@ -182,8 +202,8 @@ class Message:
     VERSION: ClassVar[int] = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            object.__setattr__(self, f.name, f.metadata["check"](f.name, getattr(self, f.name)))
+        for name, check, _ in _fields_of(type(self)):
+            object.__setattr__(self, name, check(name, getattr(self, name)))
         self._check()
 
     def _check(self) -> None:
@@ -191,8 +211,8 @@ class Message:
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"v": self.VERSION}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            out[f.name] = getattr(self, f.name)
+        for name, _, _ in _fields_of(type(self)):
+            out[name] = getattr(self, name)
         return out
 
     def encode(self) -> bytes:
@@ -224,11 +244,11 @@ class Message:
         if version != cls.VERSION:
             raise MessageError(f"{name}: schema version v={version!r}, expected {cls.VERSION}")
         kwargs = {}
-        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-            if f.name in obj:
-                kwargs[f.name] = obj[f.name]
-            elif f.default is dataclasses.MISSING:
-                raise MessageError(f"{name}: missing field {f.name!r}")
+        for field_name, _, required in _fields_of(cls):
+            if field_name in obj:
+                kwargs[field_name] = obj[field_name]
+            elif required:
+                raise MessageError(f"{name}: missing field {field_name!r}")
         try:
             return cls(**kwargs)
         except MessageError as exc:
