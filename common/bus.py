@@ -364,7 +364,7 @@ class Bus(ABC):
         sub._undeclare = self._declare_subscriber(key, sub._on_payload)
         self._closables.append(sub)
         if fetch_current:
-            self.spawn(self._fetch_into(sub, fetch_timeout_s))
+            self.spawn(self.fetch_into(sub, fetch_timeout_s))
         return sub
 
     def subscribe_queued(self, key: str, decoder: Decoder[T], depth: int = 8) -> QueuedSubscription[T]:
@@ -381,7 +381,8 @@ class Bus(ABC):
         """
         return self._declare_subscriber(key, on_payload)
 
-    async def _fetch_into(self, sub: LatestSubscription[Any], timeout_s: float) -> None:
+    async def fetch_into(self, sub: LatestSubscription[Any], timeout_s: float) -> None:
+        """Ask the holders of ``sub``'s key for what they hold and offer each answer to ``sub``."""
         for key, payload in await self.query_raw(sub.key, timeout_s):
             sub.offer(key, payload)
 
@@ -429,12 +430,30 @@ class Bus(ABC):
         """Announce presence on ``key`` until the bus closes."""
         self._closables.append(_Closer(self._declare_token(key)))
 
-    def watch_tokens(self, pattern: str) -> TokenSet:
-        """The live tokens matching ``pattern``, those already there included, kept current until the bus closes."""
+    def watch_tokens(self, pattern: str, resync_s: float | None = None) -> TokenSet:
+        """The live tokens matching ``pattern``, those already there included, kept current until the bus closes.
+
+        With ``resync_s`` the set is also checked against a liveliness query
+        every ``resync_s`` seconds (:meth:`TokenSet.resync`), for a watcher
+        that must not miss a token for good.
+        """
         tokens = TokenSet(pattern)
         tokens._undeclare = self._watch_tokens(pattern, tokens._change)
         self._closables.append(tokens)
+        if resync_s:
+            self.spawn(self._resync(tokens, resync_s))
         return tokens
+
+    async def _resync(self, tokens: TokenSet, period_s: float) -> None:
+        while True:
+            await asyncio.sleep(period_s)
+            version = tokens.version
+            try:
+                alive = await self.alive(tokens.pattern, timeout_s=min(1.0, period_s))
+            except Exception:  # no router right now: the next round asks again
+                continue
+            if tokens.resync(alive, version):
+                log.debug("liveliness tokens resynchronised", extra={"fields": {"pattern": tokens.pattern}})
 
     # -- backend hooks ------------------------------------------------------------------
     @abstractmethod
@@ -477,9 +496,13 @@ class Bus(ABC):
 
         A query travels behind the puts on the same links, and its final
         answer comes back only after the router has taken them; bounded by
-        ``timeout_s``.
+        ``timeout_s``. Best effort: a session that cannot query (its router
+        gone) returns at once, as there is nothing more to wait for.
         """
-        await self.query_raw(self.keys.key("@flush"), timeout_s)
+        try:
+            await self.query_raw(self.keys.key("@flush"), timeout_s)
+        except Exception:  # noqa: BLE001 (a shutdown path: nothing to report to)
+            log.debug("flush query failed", exc_info=True)
 
 
 class _Closer:

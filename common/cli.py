@@ -29,7 +29,7 @@ from importlib import metadata
 from typing import Sequence
 
 from common.bus import BusUnavailable, Traffic, ZenohBus
-from common.cliparse import EXIT_USAGE, Command, Parser, usage_error
+from common.cliparse import EXIT_USAGE, Command, Parser, positive_number, usage_error
 from common.instruction import next_instruction_id
 from common.keys import Keys
 from common.launcher import DEFAULT_LISTEN, SERVICES, LaunchPlan, RouterUnavailable, parse_extra_args, router_options, up
@@ -236,14 +236,7 @@ def _file_listen(config_file: str | None) -> str | None:
     return endpoints[0] if isinstance(endpoints, list) and endpoints and isinstance(endpoints[0], str) else None
 
 
-def _positive_seconds(raw: str) -> float:
-    try:
-        value = float(raw)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{raw!r} is not a number of seconds") from None
-    if not 0 < value <= 3600:
-        raise argparse.ArgumentTypeError(f"{raw} is outside (0, 3600] seconds")
-    return value
+_positive_seconds = positive_number(3600, "seconds")
 
 
 def build_parser(commands: dict[str, Command] | None = None) -> argparse.ArgumentParser:

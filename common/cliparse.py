@@ -24,6 +24,21 @@ def version() -> str:
         return "0+unknown"
 
 
+def positive_number(most: float, unit: str = "") -> Callable[[str], float]:
+    """An argparse type: a number in (0, ``most``], ``unit`` (e.g. "seconds") named in its messages."""
+
+    def parse(raw: str) -> float:
+        try:
+            value = float(raw)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{raw!r} is not a number" + (f" of {unit}" if unit else "")) from None
+        if not 0 < value <= most:
+            raise argparse.ArgumentTypeError(f"{raw} is outside (0, {most:g}]" + (f" {unit}" if unit else ""))
+        return value
+
+    return parse
+
+
 def usage_error(prog: str, message: str) -> NoReturn:
     """Print ``prog: message`` as one line and exit with status 2."""
     line = " ".join(message.split())

@@ -49,8 +49,7 @@ class CurrentInstruction:
         while True:
             await asyncio.sleep(period_s)
             with contextlib.suppress(Exception):  # no router right now: the next round asks again
-                for key, payload in await bus.query_raw(self.key, timeout_s=min(1.0, period_s)):
-                    self.sub.offer(key, payload)
+                await bus.fetch_into(self.sub, min(1.0, period_s))
 
     def current(self, key: str | None = None) -> Instruction | None:
         """The newest instruction (on ``key`` when the subscription is a wildcard)."""

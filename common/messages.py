@@ -16,7 +16,7 @@ import dataclasses
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Self
+from typing import Any, Callable, ClassVar, Iterator, Self, Sequence
 
 import msgpack
 import numpy as np
@@ -101,19 +101,6 @@ def _bool_check(name: str, x: Any) -> bool:
     return bool(x)
 
 
-def _bytes_check(max_len: int) -> Check:
-    def check(name: str, x: Any) -> bytes:
-        if isinstance(x, (bytearray, memoryview)):
-            x = bytes(x)
-        if not isinstance(x, bytes):
-            raise _fail(name, f"expected bytes, got {type(x).__name__}")
-        if len(x) > max_len:
-            raise _fail(name, f"{len(x)} bytes, at most {max_len}")
-        return x
-
-    return check
-
-
 def _seq(name: str, x: Any, max_len: int) -> tuple | np.ndarray:
     if isinstance(x, np.ndarray):
         if x.ndim != 1:
@@ -156,18 +143,24 @@ def _strs_check(max_len: int, item_len: int) -> Check:
     return check
 
 
-def _boxes_check(name: str, x: Any) -> tuple[tuple[float, float, float, float], ...]:
+def _rows(name: str, x: Any, max_rows: int, width: int, what: str) -> Iterator[tuple[str, Sequence[Any]]]:
+    """Each row of a sequence of fixed-width rows, with its name for messages (``what`` says what a row is)."""
     if isinstance(x, np.ndarray):
         x = x.tolist()
-    x = _seq(name, x, MAX_DETECTIONS)
+    for i, row in enumerate(_seq(name, x, max_rows)):
+        where = f"{name}[{i}]"
+        row = _seq(where, row, width)
+        if len(row) != width:
+            raise _fail(where, f"{what}, got {len(row)}")
+        yield where, row
+
+
+def _boxes_check(name: str, x: Any) -> tuple[tuple[float, float, float, float], ...]:
     out = []
-    for i, box in enumerate(x):
-        box = _seq(f"{name}[{i}]", box, 4)
-        if len(box) != 4:
-            raise _fail(f"{name}[{i}]", f"a box is 4 numbers (x0, y0, x1, y1), got {len(box)}")
-        x0, y0, x1, y1 = (_float_value(f"{name}[{i}]", v, -1e6, 1e6) for v in box)
+    for where, box in _rows(name, x, MAX_DETECTIONS, 4, "a box is 4 numbers (x0, y0, x1, y1)"):
+        x0, y0, x1, y1 = (_float_value(where, v, -1e6, 1e6) for v in box)
         if x1 < x0 or y1 < y0:
-            raise _fail(f"{name}[{i}]", f"corners out of order ({x0}, {y0}, {x1}, {y1})")
+            raise _fail(where, f"corners out of order ({x0}, {y0}, {x1}, {y1})")
         out.append((x0, y0, x1, y1))
     return tuple(out)
 
@@ -243,14 +236,20 @@ class Message:
         version = obj.get("v")
         if version != cls.VERSION:
             raise MessageError(f"{name}: schema version v={version!r}, expected {cls.VERSION}")
+        return cls._build(obj)
+
+    @classmethod
+    def _build(cls, obj: dict[str, Any], **given: Any) -> Self:
+        """The message from a decoded map's fields (``given`` ones come from elsewhere); raises only MessageError."""
+        name = cls.__name__
         kwargs = {}
         for field_name, _, required in _fields_of(cls):
             if field_name in obj:
                 kwargs[field_name] = obj[field_name]
-            elif required:
+            elif required and field_name not in given:
                 raise MessageError(f"{name}: missing field {field_name!r}")
         try:
-            return cls(**kwargs)
+            return cls(**given, **kwargs)
         except MessageError as exc:
             raise MessageError(f"{name}.{exc}") from None
         except Exception as exc:  # defensive: a validator bug must not escape as another type
@@ -276,7 +275,7 @@ def _buffer_check(max_len: int) -> Check:
 
 #: The first bytes of a frame payload (schema v2): "RX" + "F2".
 FRAME_MAGIC = b"RXF2"
-_FRAME_PREFIX = struct.Struct("<4sII")  # magic, header length, pixel offset
+FRAME_PREFIX = struct.Struct("<4sII")  # magic, header length, pixel offset
 #: Bytes a FrameBuffer reserves for prefix + header (a header is ~120 bytes plus the source name).
 FRAME_HEADER_SPACE = 512
 #: Raw pixel encodings, by channel order; "jpeg" decodes to RGB.
@@ -327,8 +326,8 @@ class Frame(Message):
 
     def encode(self) -> bytes:
         header = self._header()
-        offset = _FRAME_PREFIX.size + len(header)
-        return b"".join((_FRAME_PREFIX.pack(FRAME_MAGIC, len(header), offset), header, self.data))
+        offset = FRAME_PREFIX.size + len(header)
+        return b"".join((FRAME_PREFIX.pack(FRAME_MAGIC, len(header), offset), header, self.data))
 
     def to_dict(self) -> dict[str, Any]:
         out = super().to_dict()
@@ -341,7 +340,7 @@ class Frame(Message):
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise MessageError(f"Frame: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
         view = memoryview(payload).cast("B") if isinstance(payload, memoryview) else memoryview(payload)
-        if len(view) < _FRAME_PREFIX.size or bytes(view[:4]) != FRAME_MAGIC:
+        if len(view) < FRAME_PREFIX.size or bytes(view[:4]) != FRAME_MAGIC:
             first = view[0] if len(view) else None
             if first is not None and (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
                 raise MessageError(
@@ -349,12 +348,12 @@ class Frame(Message):
                     "schema v2 (header and pixels side by side): update the publisher"
                 )
             raise MessageError("Frame: not a frame (no RXF2 prefix)")
-        _magic, header_len, offset = _FRAME_PREFIX.unpack_from(view)
-        if not _FRAME_PREFIX.size + header_len <= offset <= len(view) or header_len > FRAME_HEADER_SPACE:
+        _magic, header_len, offset = FRAME_PREFIX.unpack_from(view)
+        if not FRAME_PREFIX.size + header_len <= offset <= len(view) or header_len > FRAME_HEADER_SPACE:
             raise MessageError(f"Frame: header of {header_len} bytes and pixels at {offset} do not fit a {len(view)}-byte payload")
         try:
             obj = msgpack.unpackb(
-                view[_FRAME_PREFIX.size : _FRAME_PREFIX.size + header_len], raw=False, strict_map_key=True,
+                view[FRAME_PREFIX.size : FRAME_PREFIX.size + header_len], raw=False, strict_map_key=True,
                 max_bin_len=0, max_str_len=4096, max_array_len=0, max_map_len=16, max_ext_len=0,
             )  # fmt: skip
         except Exception as exc:
@@ -366,16 +365,7 @@ class Frame(Message):
         size = obj.pop("size", None)
         if not isinstance(size, int) or size != len(view) - offset:
             raise MessageError(f"Frame: header says {size!r} pixel bytes, the payload carries {len(view) - offset}")
-        kwargs = {f.name: obj[f.name] for f in dataclasses.fields(cls) if f.name in obj}
-        for f in dataclasses.fields(cls):
-            if f.name != "data" and f.name not in obj and f.default is dataclasses.MISSING:
-                raise MessageError(f"Frame: missing field {f.name!r}")
-        try:
-            return cls(data=view[offset:], **kwargs)
-        except MessageError as exc:
-            raise MessageError(f"Frame.{exc}") from None
-        except Exception as exc:  # defensive: a validator bug must not escape as another type
-            raise MessageError(f"Frame: invalid ({type(exc).__name__}: {exc})") from None
+        return cls._build(obj, data=view[offset:])
 
     # -- pixels -------------------------------------------------------------------------
     @classmethod
@@ -448,11 +438,11 @@ class FrameBuffer:
         """
         frame = Frame(seq, stamp_ns, self.width, self.height, self.encoding, memoryview(self._buf)[FRAME_HEADER_SPACE:], source)
         header = frame._header()
-        end = _FRAME_PREFIX.size + len(header)
+        end = FRAME_PREFIX.size + len(header)
         if end > FRAME_HEADER_SPACE:
             raise MessageError(f"source: a header of {len(header)} bytes does not fit the frame's header space")
-        _FRAME_PREFIX.pack_into(self._buf, 0, FRAME_MAGIC, len(header), FRAME_HEADER_SPACE)
-        self._buf[_FRAME_PREFIX.size : end] = header
+        FRAME_PREFIX.pack_into(self._buf, 0, FRAME_MAGIC, len(header), FRAME_HEADER_SPACE)
+        self._buf[FRAME_PREFIX.size : end] = header
         self._buf[end:FRAME_HEADER_SPACE] = bytes(FRAME_HEADER_SPACE - end)
         return self._buf
 
@@ -465,8 +455,8 @@ def peek_header(payload: bytes | bytearray | memoryview) -> dict[str, Any] | Non
     try:
         view = memoryview(payload)
         if bytes(view[:4]) == FRAME_MAGIC:
-            _magic, header_len, _offset = _FRAME_PREFIX.unpack_from(view)
-            obj = msgpack.unpackb(view[_FRAME_PREFIX.size : _FRAME_PREFIX.size + min(header_len, FRAME_HEADER_SPACE)])
+            _magic, header_len, _offset = FRAME_PREFIX.unpack_from(view)
+            obj = msgpack.unpackb(view[FRAME_PREFIX.size : FRAME_PREFIX.size + min(header_len, FRAME_HEADER_SPACE)])
         else:
             obj = msgpack.unpackb(view, raw=False, max_map_len=64, max_array_len=100_000, max_bin_len=16 << 20)
     except Exception:
@@ -490,13 +480,12 @@ def encode_jpeg(image: np.ndarray, order: str = "rgb", quality: int = 90) -> byt
         raise MessageError(f"image: JPEG encoding failed ({exc})") from None
 
 
-def decode_jpeg(data: bytes | memoryview, order: str = "rgb", *, fast: bool = False) -> np.ndarray:
-    """An HxWx3 uint8 image in ``order`` from a JPEG file; ``fast`` uses libjpeg-turbo's fast DCT and upsampling."""
+def decode_jpeg(data: bytes | memoryview, order: str = "rgb") -> np.ndarray:
+    """An HxWx3 uint8 image in ``order`` from a JPEG file."""
     import simplejpeg
 
     try:
-        return simplejpeg.decode_jpeg(bytes(data) if isinstance(data, memoryview) else data, colorspace=order.upper(),
-                                      fastdct=fast, fastupsample=fast)  # fmt: skip
+        return simplejpeg.decode_jpeg(bytes(data) if isinstance(data, memoryview) else data, colorspace=order.upper())
     except (ValueError, RuntimeError) as exc:
         raise MessageError(f"data: JPEG stream does not decode ({exc})") from None
 
@@ -653,27 +642,25 @@ MESSAGE_FOR_KEY: dict[str, type[Message]] = {
 MAX_SIM_RUNS = 4096
 
 
+_RUN_VALUE = _int_check(0, 2 * MAX_SIDE_PX)
+
+
 def _runs_check(name: str, x: Any) -> tuple[tuple[int, int, int], ...]:
     """Column runs ``(index, start, stop)``: start in [0, MAX_SIDE_PX), start < stop <= start + MAX_SIDE_PX."""
-    if isinstance(x, np.ndarray):
-        x = x.tolist()
-    x = _seq(name, x, MAX_SIM_RUNS)
     out = []
-    for i, run in enumerate(x):
-        run = _seq(f"{name}[{i}]", run, 3)
-        if len(run) != 3:
-            raise _fail(f"{name}[{i}]", f"a run is 3 integers (index, start, stop), got {len(run)}")
-        index, start, stop = (_int_check(0, 2 * MAX_SIDE_PX)(f"{name}[{i}]", v) for v in run)
+    for where, run in _rows(name, x, MAX_SIM_RUNS, 3, "a run is 3 integers (index, start, stop)"):
+        index, start, stop = (_RUN_VALUE(where, v) for v in run)
         if not (start < MAX_SIDE_PX and start < stop <= start + MAX_SIDE_PX):
-            raise _fail(f"{name}[{i}]", f"columns ({start}, {stop}) are not a run")
+            raise _fail(where, f"columns ({start}, {stop}) are not a run")
         out.append((index, start, stop))
     return tuple(out)
 
 
 def _ints_check(max_len: int, lo: int, hi: int) -> Check:
+    item = _int_check(lo, hi)
+
     def check(name: str, x: Any) -> tuple[int, ...]:
         x = _seq(name, x, max_len)
-        item = _int_check(lo, hi)
         return tuple(item(f"{name}[{i}]", v) for i, v in enumerate(x))
 
     return check

@@ -181,30 +181,19 @@ class ReplicaShare:
     double work, one robot goes to one replica (the others stand by), and
     when a replica's session ends (a crash, a kill, a partition past zenoh's
     lease) its token vanishes and its robots move to the others at the next
-    frame, while the other robots stay where they are.
+    frame, while the other robots stay where they are. The token set is
+    also checked against a liveliness query every :data:`RESYNC_S` (zenoh's
+    router can miss a token declared as a watcher's history is answered).
     """
 
     def __init__(self, bus: Bus, service: str, log: logging.Logger) -> None:
         from common.service import instance_id
 
         self.me = bus.keys.health(service, instance_id())
-        self.tokens = bus.watch_tokens(bus.keys.replicas(service))
-        bus.spawn(self._resync(bus, bus.keys.replicas(service)))
+        self.tokens = bus.watch_tokens(bus.keys.replicas(service), resync_s=RESYNC_S)
         self._log = log
         self._seen_version = -1
         self._owner: dict[str, bool] = {}
-
-    async def _resync(self, bus: Bus, pattern: str) -> None:
-        """Every :data:`RESYNC_S`, ask who is alive: a token the subscription missed joins at the next round."""
-        while True:
-            await asyncio.sleep(RESYNC_S)
-            version = self.tokens.version
-            try:
-                alive = await bus.alive(pattern, timeout_s=min(1.0, RESYNC_S))
-            except Exception:  # no router right now: the next round asks again
-                continue
-            if self.tokens.resync(alive, version):
-                self._log.info("replicas resynchronised", extra={"fields": {"replicas": len(self.tokens.members | {self.me})}})
 
     @staticmethod
     def _rank(namespace: str, token: str) -> bytes:

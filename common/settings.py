@@ -294,7 +294,7 @@ def _describe_kind(kind: Any, choices: tuple[Any, ...] | None) -> str:
 
 def _converter(kind: Any) -> Callable[[str], Any]:
     if kind is bool:
-        return _parse_bool
+        return parse_bool
     if kind in (int, float, str):
         return kind
     if typing.get_origin(kind) is tuple:
@@ -351,7 +351,7 @@ def _parse_env(
     return value
 
 
-def _parse_bool(raw: str) -> bool:
+def parse_bool(raw: str) -> bool:
     low = raw.strip().lower()
     if low in ("1", "true", "yes", "on"):
         return True

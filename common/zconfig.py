@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from common.keys import validate_namespace
+from common.settings import parse_bool
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
@@ -159,10 +160,10 @@ def bus_options_from_args(
     config_file = args.zenoh_config or env.get("REFLEXNAV_ZENOH_CONFIG") or None
     shm = getattr(args, "shm", None)
     if shm is None and "REFLEXNAV_SHM" in env:
-        raw = env["REFLEXNAV_SHM"].strip().lower()
-        if raw not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-            raise BusConfigError(f"environment variable REFLEXNAV_SHM={env['REFLEXNAV_SHM']!r}: expected true or false")
-        shm = raw in ("1", "true", "yes", "on")
+        try:
+            shm = parse_bool(env["REFLEXNAV_SHM"])
+        except ValueError:
+            raise BusConfigError(f"environment variable REFLEXNAV_SHM={env['REFLEXNAV_SHM']!r}: expected true or false") from None
     if config_file is not None and not Path(config_file).expanduser().is_file():
         raise BusConfigError(f"--zenoh-config {config_file}: no such file")
     if connect is None:  # a config file's own endpoints stand unless a flag or variable names others

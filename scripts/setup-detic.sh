@@ -101,18 +101,16 @@ START=$(date +%s)
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/reflexnav-detic.XXXXXX")
 trap 'rm -rf "$WORK"' EXIT
 
-# fetch NAME COMMIT GIT_URL: the source tree of NAME at COMMIT, as $WORK/NAME.
+# fetch NAME COMMIT GIT_URL: the source tree of NAME at COMMIT, as $WORK/NAME (the archive, or git, checked below).
 fetch() {
     local name=$1 commit=$2 url=$3
     if [ -n "$SOURCES" ]; then
         local archive="$SOURCES/$name-$commit.tar.gz"
-        [ -f "$archive" ] || fail "REFLEXNAV_DETIC_SOURCES=$SOURCES has no $name-$commit.tar.gz (the pinned $name commit); put the three archives there, or unset it to clone the upstream repositories"
         mkdir -p "$WORK/unpack-$name"
         tar -xzf "$archive" -C "$WORK/unpack-$name" || fail "cannot unpack $archive"
         [ -d "$WORK/unpack-$name/$name" ] || fail "$archive does not hold a top folder named $name/"
         mv "$WORK/unpack-$name/$name" "$WORK/$name"
     else
-        command -v git >/dev/null || fail "git is needed to fetch $name (or set REFLEXNAV_DETIC_SOURCES to a folder with the archives)"
         echo "cloning $url at $commit"
         git clone --quiet --filter=blob:none "$url" "$WORK/$name" 2>&1 ||
             fail "cannot clone $url; without access to it, set REFLEXNAV_DETIC_SOURCES to a folder holding $name-$commit.tar.gz and the other two archives"

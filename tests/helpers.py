@@ -67,6 +67,15 @@ async def zenoh_peer_pair(namespace: str = "") -> AsyncIterator[tuple[ZenohBus, 
         yield a, b
 
 
+async def reflexnav_cli(*args: str, timeout: float = 60.0) -> tuple[int, str, str]:
+    """``reflexnav ARGS`` as a subprocess: (exit status, stdout, stderr)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "common.cli", *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    out, err = await asyncio.wait_for(proc.communicate(), timeout)
+    return proc.returncode, out.decode(), err.decode()
+
+
 async def wait_for(predicate: Callable[[], bool], timeout: float, what: str, interval: float = 0.02) -> None:
     """Poll ``predicate`` until true; fail the test with ``what`` after ``timeout`` s."""
     deadline = time.monotonic() + timeout

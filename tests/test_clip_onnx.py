@@ -38,18 +38,17 @@ from services.clip.runtimes import INT8_MIN_COSINE  # noqa: E402
 from services.clip.service import AUTO, Settings, choose_n_split, load_model  # noqa: E402
 from tests.helpers import (  # noqa: E402
     LineReader,
-    Proc,
     free_port,
     put_until,
     router_bus,
     score_from,
     stop_and_check,
 )
+from tests.test_clip_service import clip_service  # noqa: E402
 
 pytestmark = [pytest.mark.models, pytest.mark.usefixtures("torch_one_thread")]
 
 W, H, N = 2000, 500, 8
-OFFLINE = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
 
 
 @pytest.fixture
@@ -323,14 +322,9 @@ async def test_service_on_onnxruntime_int8_scores_like_torch_and_rotates_with_th
     rolled = np.roll(base, W // n, axis=1)  # column u now shows what column u - W/N showed
     async with router_bus(port) as bus:
         scores = bus.subscribe_queued(bus.keys.scores_clip, Scores.decode, depth=256)
-        proc = Proc.service(
-            "clip", port,
-            "--clip-model", weights.name, "--clip-model-config", str(weights.config),
-            "--clip-pretrained", str(weights.checkpoint), "--device", "cpu", "--threads", "1",
-            "--runtime", "onnxruntime", "--precision", "int8", "--n-split", "auto", "--target-hz", "1",
-            "--max-rate-hz", "50",
-            env=OFFLINE,
-        )  # fmt: skip
+        proc = clip_service(
+            port, weights, "--runtime", "onnxruntime", "--precision", "int8", "--n-split", "auto", "--target-hz", "1"
+        )
         out = LineReader(proc)
         try:
             ins = Instruction(id=1, text="Go to the kitchen", stamp_ns=time.time_ns())

@@ -18,7 +18,7 @@ from common.estop import MAX_SKEW_NS, LatchedEStop
 from common.messages import MAX_STAMP_NS, EStop, Velocity
 from services.base.safety import Twist
 from services.base.service import Settings, main
-from tests.helpers import memory_pair, wait_for
+from tests.helpers import memory_pair, reflexnav_cli, wait_for
 
 def stamp(offset_ns: int = 0) -> int:
     return max(0, min(MAX_STAMP_NS, time.time_ns() + offset_ns))
@@ -136,8 +136,7 @@ async def test_the_base_holds_the_robot_still_whatever_the_engage_says(engage_st
 @pytest.mark.zenoh
 async def test_say_and_estop_survive_hostile_holders():
     """A peer answering with an instruction id of 2^63 − 1 and a release stamped 2^63 − 1 crashes neither command."""
-    import sys
-
+    
     from common.messages import MAX_SEQ, Instruction
     from tests.helpers import endpoint, free_port, router_bus
 
@@ -152,12 +151,7 @@ async def test_say_and_estop_survive_hostile_holders():
         honest = LatchedEStop(bus)  # as the base holds it
 
         async def cli(*args: str):
-            proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "common.cli", *args, "--connect", endpoint(port),
-                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-            )  # fmt: skip
-            out, err = await asyncio.wait_for(proc.communicate(), 60.0)
-            return proc.returncode, out.decode(), err.decode()
+            return await reflexnav_cli(*args, "--connect", endpoint(port))
 
         rc, out, err = await cli("say", "Go to the kitchen")
         assert rc == 1 and "Traceback" not in err and "largest there is" in err, err

@@ -86,6 +86,9 @@ ROBOT_TIMEOUT_S = SimSettings().cmd_timeout_ms / 1000.0  # 0.25, the Fetch's bas
 ROBOT_DECEL_MPS2 = RobotLimits().max_linear_accel_mps2  # 0.75
 #: Allowance for scheduling on a loaded 2-core machine (eight processes and zenoh's threads).
 SLACK_S = 0.15
+#: Scores lost -> the robot at rest: fusion's zero, then the base's ramp at its limit (0.75 m/s^2), then at most
+#: one truth period.
+AT_REST_BOUND_S = STALE_S + FUSION_PERIOD_S + SPEED_MPS / ROBOT_DECEL_MPS2 + 0.1 + SLACK_S
 #: The robot is "at speed" (tracking) above this, as sim/truth reports its speed.
 MOVING_MPS = 0.9 * SPEED_MPS
 #: Nine sectors: one looks straight ahead, so the robot drives straight down the corridor.
@@ -436,9 +439,7 @@ async def test_both_scorers_killed_commands_zero_within_stale_after(rig: Rig):
         lambda: first_of(truths_after(rig.truth, t_kill), lambda t: t.linear_mps == 0.0), 5.0, "the robot at rest"
     )
     figures["kill -> robot at rest (s)"] = (rest.frame_stamp_ns - t_kill) / 1e9
-    # The base ramps down at its limit (0.75 m/s^2): at most one truth period after the ramp.
-    at_rest_bound_s = STALE_S + FUSION_PERIOD_S + SPEED_MPS / ROBOT_DECEL_MPS2 + 0.1 + SLACK_S
-    assert figures["kill -> robot at rest (s)"] <= at_rest_bound_s, figures
+    assert figures["kill -> robot at rest (s)"] <= AT_REST_BOUND_S, figures
     # Stays stale while the scorers are gone.
     await asyncio.sleep(1.0)  # a window to observe
     later = velocities_after(rig.velocity, zero.stamp_ns)
@@ -601,8 +602,7 @@ async def test_both_scorers_frozen_fusion_stops_driving_and_resumes(rig: Rig):
     figures["thaw -> robot at speed (s)"] = (moving.frame_stamp_ns - t_cont) / 1e9
     print(figures_line("drill 4b: both scorers frozen 3 s", figures))
     assert figures["freeze -> fusion commands zero (s)"] <= STALE_S + FUSION_PERIOD_S + SLACK_S, figures
-    at_rest_bound_s = STALE_S + FUSION_PERIOD_S + SPEED_MPS / ROBOT_DECEL_MPS2 + 0.1 + SLACK_S
-    assert figures["freeze -> robot at rest (s)"] <= at_rest_bound_s, figures
+    assert figures["freeze -> robot at rest (s)"] <= AT_REST_BOUND_S, figures
     assert figures["thaw -> fusion drives (s)"] <= 2.0, figures
 
 
@@ -1020,37 +1020,18 @@ async def test_scores_and_scans_stamped_10_s_off_are_not_fresh_and_fusion_says_s
         await first(lambda: holder.current(), 5.0, "the instruction held")
         player = asyncio.create_task(play())
         ahead_s, behind_s = 10 * 10**9, -10 * 10**9
-        await phase("true stamps -> track", 0, 0, track, None)
-        await phase(
-            "scores 10 s ahead -> zero, stale",
-            ahead_s,
-            0,
-            lambda v: v.is_zero and v.reason == "stale",
-            keys.scores_clip,
-        )
-        await phase("true stamps again -> track", 0, 0, track, None)
-        await phase(
-            "scan 10 s behind -> zero, blocked",
-            0,
-            behind_s,
-            lambda v: v.is_zero and v.reason == "blocked",
-            keys.sensors_scan,
-        )
-        await phase(
-            "scores 10 s behind -> zero, stale",
-            behind_s,
-            0,
-            lambda v: v.is_zero and v.reason == "stale",
-            keys.scores_clip,
-        )
-        await phase(
-            "scan 10 s ahead -> zero, blocked",
-            0,
-            ahead_s,
-            lambda v: v.is_zero and v.reason == "blocked",
-            keys.sensors_scan,
-        )
-        await phase("true stamps at last -> track", 0, 0, track, None)
+        stale = lambda v: v.is_zero and v.reason == "stale"
+        blocked = lambda v: v.is_zero and v.reason == "blocked"
+        for what, scores_ns, scan_ns, expect, key in (
+            ("true stamps -> track", 0, 0, track, None),
+            ("scores 10 s ahead -> zero, stale", ahead_s, 0, stale, keys.scores_clip),
+            ("true stamps again -> track", 0, 0, track, None),
+            ("scan 10 s behind -> zero, blocked", 0, behind_s, blocked, keys.sensors_scan),
+            ("scores 10 s behind -> zero, stale", behind_s, 0, stale, keys.scores_clip),
+            ("scan 10 s ahead -> zero, blocked", 0, ahead_s, blocked, keys.sensors_scan),
+            ("true stamps at last -> track", 0, 0, track, None),
+        ):
+            await phase(what, scores_ns, scan_ns, expect, key)
         lines = {key: len(warnings(key)) for key in (keys.scores_clip, keys.scores_detic, keys.sensors_scan)}
         figures["clock skew warnings per key"] = lines
         print(figures_line("drill 8: clock skew 10 s", figures))

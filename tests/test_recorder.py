@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import sys
 import threading
 import time
 
@@ -16,18 +15,10 @@ from common.messages import EStop, Frame, Scores, Velocity
 from services.base.ros import TWIST, Ros1Codec
 from services.base.safety import Twist
 from services.recorder.mcapio import read, summary
-from tests.helpers import endpoint, free_port, router_bus
+from tests.helpers import endpoint, free_port, reflexnav_cli, router_bus
 
 
 TWIST_KEY = Ros1Codec().topic_key(TWIST, "/cmd_vel")
-
-
-async def cli(*args: str, timeout: float = 60.0) -> tuple[int, str, str]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "common.cli", *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
-    )
-    out, err = await asyncio.wait_for(proc.communicate(), timeout)
-    return proc.returncode, out.decode(), err.decode()
 
 
 async def play(bus, stop: asyncio.Event) -> collections.Counter:
@@ -59,7 +50,7 @@ async def test_a_recording_round_trip_same_keys_counts_and_pace(tmp_path):
     out = tmp_path / "run.mcap"
     async with router_bus(port) as bus:
         stop = asyncio.Event()
-        recorder = asyncio.create_task(cli("record", "--out", str(out), "--duration-s", "3", "--connect", endpoint(port)))
+        recorder = asyncio.create_task(reflexnav_cli("record", "--out", str(out), "--duration-s", "3", "--connect", endpoint(port)))
         await asyncio.sleep(1.0)  # the recorder's session is up and subscribed
         player = asyncio.create_task(play(bus, stop))
         await asyncio.sleep(1.5)
@@ -70,6 +61,7 @@ async def test_a_recording_round_trip_same_keys_counts_and_pace(tmp_path):
     assert rc == 0, err
     assert "dropped 0" in text
     got = summary(out)
+    assert bus.keys.cmd_estop not in got, "a message put after the recording ended is in it"
     assert got[bus.keys.frames_equirect][0] == "reflexnav.Frame"
     assert got[bus.keys.scores_clip][0] == "reflexnav.Scores"
     assert got[bus.keys.cmd_velocity][0] == "reflexnav.Velocity"
@@ -84,7 +76,7 @@ async def test_a_recording_round_trip_same_keys_counts_and_pace(tmp_path):
     lock = threading.Lock()
     async with router_bus(port2) as bus2:
         bus2.tap("**", lambda key, payload: (lock.acquire(), arrivals.append((time.monotonic(), key)), lock.release()))
-        rc, text, err = await cli("replay", str(out), "--connect", endpoint(port2))
+        rc, text, err = await reflexnav_cli("replay", str(out), "--connect", endpoint(port2))
         await asyncio.sleep(0.3)
     assert rc == 0, err
     by_key = collections.Counter(key for _, key in arrivals)
@@ -119,7 +111,7 @@ async def test_a_simulator_run_round_trip_same_keys_counts_and_timing(tmp_path):
                 assert all(p.alive() for p in procs), [r.text() for r in readers]
                 assert time.monotonic() < deadline, "no state/odom from the simulator through the base bridge"
                 await asyncio.sleep(0.1)
-            rc, text, err = await cli("record", "--out", str(out), "--duration-s", "4", "--connect", endpoint(port))
+            rc, text, err = await reflexnav_cli("record", "--out", str(out), "--duration-s", "4", "--connect", endpoint(port))
     finally:
         for p in procs:
             p.stop()
@@ -139,7 +131,7 @@ async def test_a_simulator_run_round_trip_same_keys_counts_and_timing(tmp_path):
 
     async with router_bus(port2) as bus2:
         bus2.tap("**", on_sample)
-        rc, text, err = await cli("replay", str(out), "--connect", endpoint(port2))
+        rc, text, err = await reflexnav_cli("replay", str(out), "--connect", endpoint(port2))
         await asyncio.sleep(0.3)
     assert rc == 0, err
     assert collections.Counter(key for _, key in arrivals) == recorded_counts

@@ -38,7 +38,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import math
-import sys
 import time
 
 import pytest
@@ -47,7 +46,7 @@ from common.bus import Traffic
 from common.instruction import CurrentInstruction
 from common.messages import Frame, Instruction, Scores, Velocity
 from services.recorder.mcapio import read, summary
-from tests.helpers import LineReader, Proc, endpoint, free_port, router_bus, wait_for
+from tests.helpers import LineReader, Proc, endpoint, free_port, reflexnav_cli, router_bus, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.models]
 
@@ -59,14 +58,6 @@ HEADING_TOL_RAD = 1e-6
 MIN_MATCHED = 30
 #: Warm-up frames the test sends itself before the replay: seqs no recorded frame has.
 WARM_SEQ = 10**12
-
-
-async def cli(*args: str, timeout: float = 60.0) -> tuple[int, str, str]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "common.cli", *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
-    )
-    out, err = await asyncio.wait_for(proc.communicate(), timeout)
-    return proc.returncode, out.decode(), err.decode()
 
 
 def decisions(velocities) -> dict[int, tuple[float, float]]:
@@ -119,7 +110,7 @@ async def test_replaying_the_camera_into_live_scorers_and_fusion_gives_the_same_
             await wait_for(lambda: holders[0].current() == ins, 10.0, "the router holds the instruction")
             await wait_for(lambda: (got := scores.latest()) is not None and got.msg.instruction_id == ins.id, 90.0,
                            "the run's CLIP scores the instruction")  # fmt: skip
-            rc, text, err = await cli("record", "--out", str(out), "--duration-s", str(RECORD_S),
+            rc, text, err = await reflexnav_cli("record", "--out", str(out), "--duration-s", str(RECORD_S),
                                       "--connect", endpoint(run_port))  # fmt: skip
             assert rc == 0, err
             for proc, _ in procs[2:]:
@@ -142,7 +133,7 @@ async def test_replaying_the_camera_into_live_scorers_and_fusion_gives_the_same_
                 bus2.put(bus2.keys.frames_equirect, Frame.from_image(warm, seq=seq, stamp_ns=time.time_ns()))
                 seq += 1
                 await asyncio.sleep(0.2)
-            rc, text, err = await cli("replay", str(out), "--keys", "frames/equirect", "--restamp",
+            rc, text, err = await reflexnav_cli("replay", str(out), "--keys", "frames/equirect", "--restamp",
                                       "--connect", endpoint(replay_port))  # fmt: skip
             assert rc == 0, err
             assert f"replayed {recorded['frames/equirect'][1]} messages on 1 keys" in text, text

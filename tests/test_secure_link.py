@@ -36,7 +36,6 @@ import re
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +48,7 @@ from common.keys import Keys
 from common.messages import EStop, Instruction, Scan, Velocity
 from common.zconfig import BusOptions, zenoh_config
 from tests.helpers import REPO, LineReader, Proc, free_port, wait_alive, wait_for
+from tests.test_base_service import RosSide, Sample
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -179,47 +179,23 @@ def router(certs: Certs):
 # -- the robot side of the ROS bridge -------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Sample:
-    t: float
-    key: str
-    vx: float
-    wz: float
+class RobotSide(RosSide):
+    """What reaches the robot's /cmd_vel (the stand-in zenoh-bridge-ros1's subscription), decoded with the base's codec.
 
-    @property
-    def zero(self) -> bool:
-        return self.vx == 0.0 and self.wz == 0.0
-
-
-class RobotSide:
-    """What reaches the robot's /cmd_vel (the stand-in zenoh-bridge-ros1's subscription), decoded with rosbags."""
+    Unlike the base tests' collector it takes any Twist: a hostile peer's may set every field.
+    """
 
     def __init__(self) -> None:
         from services.base.ros import TWIST as TWIST_TYPE
         from services.base.ros import Ros1Codec
 
+        super().__init__()
         self._codec, self._type = Ros1Codec(), TWIST_TYPE
-        self._lock = threading.Lock()
-        self.samples: list[Sample] = []
 
     def on_payload(self, key: str, payload: bytes) -> None:
         msg = self._codec.deserialize(payload, self._type)
         with self._lock:
-            self.samples.append(Sample(time.monotonic(), key, float(msg.linear.x), float(msg.angular.z)))
-
-    def since(self, t: float) -> list[Sample]:
-        with self._lock:
-            return [s for s in self.samples if s.t > t]
-
-    async def first(self, after: float, pred, what: str, timeout: float = 5.0) -> Sample:
-        deadline = time.monotonic() + timeout
-        while True:
-            found = [s for s in self.since(after) if pred(s)]
-            if found:
-                return found[0]
-            if time.monotonic() > deadline:
-                raise AssertionError(f"nothing on the robot's cmd_vel within {timeout} s: {what}")
-            await asyncio.sleep(0.005)
+            self._samples.append(Sample(time.monotonic(), key, float(msg.linear.x), float(msg.angular.z)))
 
 
 def laser_scan_payload(ranges_m: float) -> bytes:
@@ -431,7 +407,7 @@ async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs:
                 await asyncio.sleep(0.05)
                 assert time.monotonic() - t0 < 10.0, "fusion's command never reached the robot"
             figures["fusion command to robot (s)"] = robot.since(t0)[0].t - t0
-            last = robot.samples[-1]
+            last = robot.since(0.0)[-1]
             assert (last.vx, last.wz) == (0.2, 0.1)
             stale = await robot.first(last.t, lambda s: s.zero, "zero when fusion's command went stale")
 

@@ -199,6 +199,17 @@ class Ros1Codec(RosCodec):
     def deserialize(self, payload: bytes, typename: str) -> Any:
         return self.types.deserialize_ros1(payload, typename)
 
+    def decode_twist(self, payload: bytes) -> Twist:
+        """The planar part of a ``geometry_msgs/Twist`` (linear x, y and angular z), as the robot side reads the
+        base's command (the simulator); MessageError if it is not a finite Twist."""
+        if len(payload) != 48:  # six float64: a Twist has no other size in ROS 1
+            raise MessageError(f"{TWIST}: {len(payload)} bytes, a Twist is 48")
+        msg = self._parse(payload, TWIST)
+        twist = Twist(float(msg.linear.x), float(msg.linear.y), float(msg.angular.z))
+        if not twist.is_finite:
+            raise MessageError(f"{TWIST}: not finite {(twist.linear_x_mps, twist.linear_y_mps, twist.angular_z_radps)}")
+        return twist
+
     def md5(self, typename: str) -> str:
         """The ROS 1 md5sum of ``typename``'s definition, computed by rosbags."""
         return self.types.generate_msgdef(typename)[1]

@@ -34,7 +34,6 @@ the gate.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -201,6 +200,5 @@ async def main(settings: Settings, bus: Bus) -> None:
         # Whatever ends the bridge (SIGINT/SIGTERM cancel it), the robot is last told zero, and that zero
         # has left this process before the session closes (a service manager stops everything at once).
         bridge.send(ZERO)
-        with contextlib.suppress(Exception):
-            await asyncio.shield(bus.flush())
+        await asyncio.shield(bus.flush())
         log.info("sent zero on shutdown", extra={"fields": {"to": link.target}})

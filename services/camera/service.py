@@ -42,7 +42,7 @@ import numpy as np
 from common.bus import Bus, Publisher
 from common.clock import Backoff, RateCap
 from common.log import RateLimitedLog
-from common.messages import Frame, FrameBuffer, encode_jpeg
+from common.messages import Frame, FrameBuffer
 from common.settings import Settings as _Base
 from common.settings import SettingsError, backend, backend_config, setting
 from services.camera.calibration import Calibration, CalibrationError
@@ -202,9 +202,10 @@ class Pipeline:
             band = self.make_band(image)
             if band is None:
                 return None
-            frame = Frame(seq, grabbed.stamp_ns, self.band.width, self.band.height, "jpeg",
-                          encode_jpeg(band, order, s.jpeg_quality), self.source_name)  # fmt: skip
-            return frame.encode()
+            return Frame.from_image(
+                band, seq=seq, stamp_ns=grabbed.stamp_ns, encoding="jpeg", order=order, jpeg_quality=s.jpeg_quality,
+                source=self.source_name,
+            ).encode()  # fmt: skip
         encoding = "rgb8" if order == "rgb" else "bgr8"
         buffer = self._raw.get(encoding)
         if buffer is None:
@@ -223,10 +224,11 @@ class Pipeline:
                 height, width, _, _ = simplejpeg.decode_jpeg_header(data)
             except ValueError:
                 return None
-        else:
-            height, width = grabbed.image.shape[:2]
-            data = encode_jpeg(grabbed.image, grabbed.order, self.settings.jpeg_quality)
-        return Frame(seq, grabbed.stamp_ns, width, height, "jpeg", data, self.source_name).encode()
+            return Frame(seq, grabbed.stamp_ns, width, height, "jpeg", data, self.source_name).encode()
+        return Frame.from_image(
+            grabbed.image, seq=seq, stamp_ns=grabbed.stamp_ns, encoding="jpeg", order=grabbed.order,
+            jpeg_quality=self.settings.jpeg_quality, source=self.source_name,
+        ).encode()  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------

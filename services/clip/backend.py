@@ -26,6 +26,8 @@ class ClipContext:
     fit: str = "squash"
     device: str = "auto"
     precision: str = "auto"
+    #: Where the image tower runs (``--runtime``: torch or onnxruntime; services/clip/runtimes.py).
+    runtime: str = "torch"
     #: The service's bus, for stand-ins that read it (the simulator's oracle); None outside a service.
     bus: Any = None
 

@@ -28,6 +28,7 @@ copy), one that wraps around the band's edges is joined from its two parts.
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from typing import Sequence
 
 import cv2
@@ -91,23 +92,30 @@ def fit_bands(
     mode: str,
     fill_rgb: tuple[int, int, int],
     out: np.ndarray | None = None,
+    pool: Executor | None = None,
 ) -> np.ndarray:
     """All sectors of all bands, fitted: ``(len(bands) * n_split, H, W, 3)`` uint8, band-major.
 
     ``out`` may be a preallocated (e.g. pinned) buffer of exactly that shape.
+    With ``pool`` the crops are fitted on its threads side by side (OpenCV's
+    resize releases the GIL).
     """
     shape = (len(bands) * n_split, size_hw[0], size_hw[1], 3)
     if out is None:
         out = np.empty(shape, dtype=np.uint8)
     elif out.shape != shape or out.dtype != np.uint8:
         raise ValueError(f"out buffer is {out.shape} {out.dtype}, need {shape} uint8")
-    k = 0
+    crops = []
     for band in bands:
         if band.ndim != 3 or band.shape[2] != 3 or band.dtype != np.uint8:
             raise ValueError(f"expected an HxWx3 uint8 RGB band, got {band.shape} {band.dtype}")
         if band.shape[1] < n_split:
             raise ValueError(f"a band {band.shape[1]} px wide cannot be split into {n_split} sectors")
-        for crop in crop_sectors(band, n_split, overlap, copy=False):
-            fit_crop(crop, size_hw, mode, fill_rgb, out[k])
-            k += 1
+        crops += crop_sectors(band, n_split, overlap, copy=False)
+    fit = lambda k: fit_crop(crops[k], size_hw, mode, fill_rgb, out[k])  # noqa: E731
+    if pool is None or len(crops) < 2:
+        for k in range(len(crops)):
+            fit(k)
+    else:
+        list(pool.map(fit, range(len(crops))))
     return out

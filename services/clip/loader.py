@@ -69,7 +69,7 @@ class LoadedClip:
     dtype: Any  # torch dtype of the encoder's input
     context_length: int
     #: What --clip-pretrained resolved to (where an ONNX export of these weights is cached).
-    source: WeightsSource | None = None
+    source: WeightsSource
 
 
 def resolve_device(device: str, precision: str) -> tuple[Any, Any, str]:
@@ -194,14 +194,14 @@ def load_open_clip(
 def build(config: OpenClipConfig, context: ClipContext) -> Any:
     """The ``open_clip`` entry of :data:`services.clip.backend.CLIP_BACKENDS`: a warmed-up ClipSectorModel.
 
-    The context's ``runtime`` (``torch`` when it has none) and ``precision``
+    The context's ``runtime`` and ``precision``
     choose where the image tower runs (:mod:`services.clip.runtimes`): int8,
     and every precision of ONNX Runtime, start from the fp32 weights on the
     CPU, which the agreement guard compares them with.
     """
     from services.clip.runtimes import RUNTIMES
 
-    runtime = getattr(context, "runtime", "torch")
+    runtime = context.runtime
     if runtime not in RUNTIMES:
         raise ModelLoadError(f"--runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
     device, precision = context.device, context.precision
@@ -217,7 +217,7 @@ def build(config: OpenClipConfig, context: ClipContext) -> Any:
         model_config=config.model_config,
         cache_dir=config.cache_dir,
         device=device,
-        precision="fp32" if runtime == "onnxruntime" else precision,
+        precision=precision,
     )
     from services.clip.model import ClipSectorModel
 
@@ -227,7 +227,7 @@ def build(config: OpenClipConfig, context: ClipContext) -> Any:
 
         from services.clip.runtimes import attach_image_tower
 
-        source = loaded.source or resolve_weights(config.pretrained, config.model)
+        source = loaded.source
         arch = Path(source.value).name if source.kind == "folder" else config.model
         attach_image_tower(
             model, runtime=runtime, precision=precision, source=source, arch=arch, threads=torch.get_num_threads()

@@ -35,8 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from common.scorer import SectorResult
-from common.sectors import crop_sectors
-from services.clip.crops import FIT_MODES, fit_bands, fit_crop
+from services.clip.crops import FIT_MODES, fit_bands
 
 log = logging.getLogger("clip.model")
 
@@ -185,14 +184,9 @@ class ClipSectorModel:
             else:
                 buf = np.empty(shape, dtype=np.uint8)
             self._buffers = {count: buf}  # keep one: the batch size rarely changes
-        usable = all(b.ndim == 3 and b.shape[2] == 3 and b.dtype == np.uint8 and b.shape[1] >= self.n_split for b in bands)
-        if self._fit_pool is None or count < 2 or not usable:  # (fit_bands raises the error for a band it refuses)
-            return fit_bands(bands, self.n_split, self.overlap, self.input_hw, self.fit, self.fill_rgb, out=buf)
-        # OpenCV's resize releases the GIL: the crops of a frame are fitted on the CPU threads side by side
-        # (10.3 -> 7.4 ms for the 8 crops of a 2000 x 500 band on two cores).
-        crops = [c for band in bands for c in crop_sectors(band, self.n_split, self.overlap, copy=False)]
-        list(self._fit_pool.map(lambda k: fit_crop(crops[k], self.input_hw, self.fit, self.fill_rgb, buf[k]), range(count)))
-        return buf
+        # The crops of a frame are fitted on the CPU threads side by side (10.3 -> 7.4 ms for the 8 crops of a
+        # 2000 x 500 band on two cores).
+        return fit_bands(bands, self.n_split, self.overlap, self.input_hw, self.fit, self.fill_rgb, out=buf, pool=self._fit_pool)
 
     def normalisation(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(scale, shift), each (1, 3, 1, 1) float32: the encoder input is ``pixel * scale - shift`` per channel."""

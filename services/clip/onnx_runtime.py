@@ -370,6 +370,21 @@ class OnnxTower:
         self.cache = OnnxCache.for_weights(source, arch, weights_digest(getattr(model, "visual", model)), folder)
         #: Files this start wrote itself (no need to check their digests again).
         self._made: dict[str, Path] = {}
+        #: Cached files this start has checked already (a 350 MB fp32 export is hashed once per start).
+        self._checked: dict[str, Path] = {}
+
+    def _cached(self, precision: str) -> Path | None:
+        """This start's file of ``precision``, or the cache's once its digest checks out; None if neither."""
+        path = self._made.get(precision) or self._checked.get(precision)
+        if path is None:
+            path = self.cache.find(precision)
+            if path is not None:
+                self._checked[precision] = path
+        return path
+
+    def _forget(self, precision: str) -> None:
+        self._made.pop(precision, None)
+        self._checked.pop(precision, None)
 
     def encoder(self, precision: str) -> tuple[OnnxImageEncoder, float]:
         """A session of ``precision`` and its min cosine to torch fp32 on the probes (exported if needed).
@@ -379,7 +394,7 @@ class OnnxTower:
         caller's guard.
         """
         for attempt in (1, 2):
-            path = self._made.get(precision) or self.cache.find(precision)
+            path = self._cached(precision)
             if path is None:
                 path = self._make(precision)
             elif precision not in self._made:
@@ -388,13 +403,13 @@ class OnnxTower:
             try:
                 session = OnnxImageEncoder(path, self.threads)
             except OnnxLoadError as exc:
-                self._made.pop(precision, None)
+                self._forget(precision)
                 self.cache.discard(path, f"ONNX Runtime cannot load it ({exc})")
                 continue
             with torch.inference_mode():
                 cosine = min_cosine(session(self.probe), self.reference)
             if precision == "fp32" and cosine < FP32_MIN_COSINE:
-                self._made.pop(precision, None)
+                self._forget(precision)
                 self.cache.discard(path, f"its fp32 output differs from torch's (cosine {cosine:.6f})")
                 if attempt == 2:
                     raise ModelLoadError(f"the ONNX export does not reproduce torch fp32 (cosine {cosine:.6f}): use --runtime torch")
@@ -416,7 +431,7 @@ class OnnxTower:
             log.info("ONNX export", extra={"fields": {"file": str(path), "mb": round(path.stat().st_size / 1e6, 1),
                                                       "export_s": round(time.perf_counter() - t0, 2)}})  # fmt: skip
             return path
-        source = self._made.get("fp32") or self.cache.find("fp32") or self._make("fp32")
+        source = self._cached("fp32") or self._make("fp32")
         t0 = time.perf_counter()
         path = self.cache.store(precision, lambda tmp: quantize_int8(source, tmp))
         self._made[precision] = path

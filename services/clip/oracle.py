@@ -64,6 +64,7 @@ def describe_sectors(
         for a, b in o.spans:
             m[np.arange(a, b) % width] = True
         masks.append(m)
+    totals = [int(m.sum()) for m in masks]
     out = []
     for cols in sector_columns(width, n_split, overlap):
         words: list[str] = []
@@ -72,8 +73,7 @@ def describe_sectors(
             if name and count >= min_region_share * len(cols):
                 words.append(name)
         inside = []
-        for o, m in zip(truth.objects, masks):
-            total = int(m.sum())
+        for o, m, total in zip(truth.objects, masks, totals):
             share = int(m[cols].sum())
             pixels = o.pixels * share / total if total else 0.0
             if share and pixels >= max(min_pixels, 1):

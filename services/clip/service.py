@@ -54,13 +54,6 @@ DEFAULT_N_SPLIT = 8
 
 
 @dataclass(frozen=True)
-class ClipRunContext(ClipContext):
-    """:class:`ClipContext` plus where the image tower runs (``--runtime``); the open_clip backend reads it."""
-
-    runtime: str = "torch"
-
-
-@dataclass(frozen=True)
 class Settings(RuntimeSettings):
     clip_backend: str = backend(CLIP_BACKENDS, "open_clip", "model backend")
     clip_backend_config: Any = backend_config("clip_backend")
@@ -102,9 +95,9 @@ class Settings(RuntimeSettings):
         """What ``--n-split auto`` must hold: ``target_hz``, or the rate cap when it is not given."""
         return self.target_hz or self.max_rate_hz
 
-    def context(self, bus: Any = None) -> ClipRunContext:
+    def context(self, bus: Any = None) -> ClipContext:
         n = DEFAULT_N_SPLIT if self.n_split == AUTO else self.n_split
-        return ClipRunContext(n, self.overlap, self.fit, self.device, self.precision, bus, runtime=self.runtime)
+        return ClipContext(n, self.overlap, self.fit, self.device, self.precision, runtime=self.runtime, bus=bus)
 
 
 def score_time_s(model: Any, n_split: int) -> float:

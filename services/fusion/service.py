@@ -16,7 +16,6 @@ services.fusion.controller; this module only wires them to the bus.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import logging
 from dataclasses import dataclass
@@ -112,5 +111,4 @@ async def main(settings: Settings, bus: Bus) -> None:
     finally:
         # Leaving the loop (shutdown, crash): tell the base to stop now rather than at its timeout.
         pub.put(Velocity(bus.clock.time_ns(), 0.0, 0.0, 0.0, reason="idle"))
-        with contextlib.suppress(Exception):
-            await asyncio.shield(bus.flush())
+        await asyncio.shield(bus.flush())

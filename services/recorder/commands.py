@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Sequence
 
 from common.bus import Traffic, ZenohBus
-from common.cliparse import Command, Parser, usage_error
+from common.cliparse import Command, Parser, positive_number, usage_error
 from common.keys import Keys
 from common.log import add_log_arguments, log_options, setup_logging
 from common.service import _run
@@ -45,16 +45,6 @@ from common.zconfig import BusConfigError, add_bus_arguments, bus_options_from_a
 MAX_PENDING = 512
 #: Keys that control the robot: replayed with control traffic (express, real-time priority) like the originals.
 CONTROL_SUFFIXES = ("cmd/velocity", "cmd/estop", "cmd/instruction")
-
-
-def _seconds(raw: str) -> float:
-    try:
-        value = float(raw)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{raw!r} is not a number") from None
-    if not 0 < value <= 86400:
-        raise argparse.ArgumentTypeError(f"{raw} is outside (0, 86400]")
-    return value
 
 
 def _key_expr(raw: str) -> str:
@@ -135,7 +125,7 @@ async def record(bus: ZenohBus, pattern: str, out: Path, duration_s: float | Non
 def record_main(argv: Sequence[str], prog: str) -> int:
     parser = Parser(prog=prog, description=__doc__)
     parser.add_argument("--out", required=True, type=Path, help="the MCAP file to write")
-    parser.add_argument("--duration-s", type=_seconds, default=None, help="stop after this long (default: Ctrl-C)")
+    parser.add_argument("--duration-s", type=positive_number(86400), default=None, help="stop after this long (default: Ctrl-C)")
     _common(parser)
     args = parser.parse_args(argv)
     if args.out.is_dir() or not args.out.parent.is_dir():
@@ -181,7 +171,7 @@ async def replay(bus: ZenohBus, path: Path, pattern: str, rate: float, restamp: 
 def replay_main(argv: Sequence[str], prog: str) -> int:
     parser = Parser(prog=prog, description=__doc__)
     parser.add_argument("recording", type=Path, help="an MCAP file written by reflexnav record")
-    parser.add_argument("--rate", type=_seconds, default=1.0, help="playback speed: 1 the recorded pace, 2 twice as fast")
+    parser.add_argument("--rate", type=positive_number(86400), default=1.0, help="playback speed: 1 the recorded pace, 2 twice as fast")
     parser.add_argument("--restamp", action="store_true",
                         help="stamp the messages on this clock, as if recorded now (for replaying into fusion)")  # fmt: skip
     _common(parser)

@@ -17,8 +17,8 @@ the message's own ``stamp_ns`` when it has one.
 
 from __future__ import annotations
 
+import functools
 import re
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
@@ -26,7 +26,7 @@ from typing import BinaryIO, Callable, Iterator
 import msgpack
 
 from common import keys as _keys
-from common.messages import FRAME_MAGIC, MESSAGE_FOR_KEY, peek_header
+from common.messages import FRAME_MAGIC, FRAME_PREFIX, MESSAGE_FOR_KEY, peek_header
 
 PROFILE = "reflexnav"
 _ROS1_KEY = re.compile(r"^([0-9a-f]+)/([0-9a-f]{32})/(.+)$")
@@ -41,8 +41,9 @@ class Recorded:
     payload: bytes
 
 
+@functools.lru_cache(maxsize=4096)
 def message_type(key: str) -> str | None:
-    """The reflexnav message type name of a concrete key under any namespace, or None."""
+    """The reflexnav message type name of a concrete key under any namespace, or None (asked per message: cached)."""
     for name, cls in MESSAGE_FOR_KEY.items():
         if key == name or key.endswith("/" + name):
             return cls.__name__
@@ -73,7 +74,6 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._schemas: dict[tuple[str, str], int] = {}
         self._sequence: dict[str, int] = {}
-        self.messages = 0
 
     def _schema(self, name: str, encoding: str, data: bytes) -> int:
         sid = self._schemas.get((name, encoding))
@@ -105,7 +105,6 @@ class McapRecorder:
             self._channel(key), log_time=log_time_ns, data=payload,
             publish_time=stamp if isinstance(stamp, int) and stamp >= 0 else log_time_ns, sequence=seq,
         )  # fmt: skip
-        self.messages += 1
 
     def finish(self) -> None:
         self._writer.finish()
@@ -149,7 +148,6 @@ def _ros1_definition(ros_type: str) -> bytes:
         return b""
 
 
-_PREFIX = struct.Struct("<4sII")  # a frame's prefix (docs/design.md, "Frames on the wire")
 
 
 def restamp(key: str, payload: bytes, shift: Callable[[int], int]) -> bytes:
@@ -169,21 +167,21 @@ def restamp(key: str, payload: bytes, shift: Callable[[int], int]) -> bytes:
     view = memoryview(payload)
     if bytes(view[:4]) == FRAME_MAGIC:
         try:
-            _magic, header_len, offset = _PREFIX.unpack_from(view)
-            header = msgpack.unpackb(view[_PREFIX.size : _PREFIX.size + header_len], raw=False)
+            _magic, header_len, offset = FRAME_PREFIX.unpack_from(view)
+            header = msgpack.unpackb(view[FRAME_PREFIX.size : FRAME_PREFIX.size + header_len], raw=False)
         except Exception:  # a frame that does not parse goes out as it came (its subscribers drop it)
             return payload
-        if not isinstance(header, dict) or not _PREFIX.size + header_len <= offset <= len(view):
+        if not isinstance(header, dict) or not FRAME_PREFIX.size + header_len <= offset <= len(view):
             return payload
         _shift_map(header, shift)
         packed = msgpack.packb(header, use_bin_type=True)
-        if _PREFIX.size + len(packed) <= offset:  # in place: the pixels stay where they are
+        if FRAME_PREFIX.size + len(packed) <= offset:  # in place: the pixels stay where they are
             out = bytearray(view[:offset])
-            _PREFIX.pack_into(out, 0, FRAME_MAGIC, len(packed), offset)
-            out[_PREFIX.size : offset] = packed + bytes(offset - _PREFIX.size - len(packed))
+            FRAME_PREFIX.pack_into(out, 0, FRAME_MAGIC, len(packed), offset)
+            out[FRAME_PREFIX.size : offset] = packed + bytes(offset - FRAME_PREFIX.size - len(packed))
             return bytes(out) + bytes(view[offset:])
-        new_offset = _PREFIX.size + len(packed)
-        return _PREFIX.pack(FRAME_MAGIC, len(packed), new_offset) + packed + bytes(view[offset:])
+        new_offset = FRAME_PREFIX.size + len(packed)
+        return FRAME_PREFIX.pack(FRAME_MAGIC, len(packed), new_offset) + packed + bytes(view[offset:])
     try:
         obj = msgpack.unpackb(payload, raw=False)
     except Exception:  # not a msgpack map: not ours to touch

@@ -53,7 +53,7 @@ from common.cliparse import Command, Parser, usage_error
 from common.launcher import DEFAULT_LISTEN, LaunchPlan, RouterUnavailable, parse_extra_args
 from common.settings import SettingsError
 from common.zconfig import BusConfigError, check_endpoint
-from services.sim.experiment import MODES, EndRule, Run, Setup, Step, StepResult, system_setup
+from services.sim.experiment import MODES, EndRule, Run, Setup, Step, StepResult, system_setup, task_steps
 from services.sim.scene import Scene, SceneError, load_scene
 
 log = logging.getLogger("sim.demo")
@@ -175,7 +175,7 @@ def steps_for(scene: Scene, instruction: str | None) -> list[Step]:
     """The scene's sequence (advanced), or one instruction with the target of the task it names (if any)."""
     if instruction is None:
         if scene.sequence:
-            return [Step(t.instruction, t.target, t.success_radius, i) for i, t in enumerate(scene.tasks)]
+            return task_steps(scene)
         instruction = (
             DEFAULT_INSTRUCTION
             if any(t.instruction == DEFAULT_INSTRUCTION for t in scene.tasks) or not scene.tasks

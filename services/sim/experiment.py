@@ -252,15 +252,3 @@ def not_run(step: Step, mode: str, trial: int, index: int, pose: tuple[float, fl
         step.instruction, mode, trial, index, error, error, False, True, 0.0, 0.0, "not-run", step.task, step.target,
         step.success_radius, [(0.0, *pose)],
     )  # fmt: skip
-
-
-def replace_args(setup: Setup, name: str, **flags: Any) -> Setup:
-    """``setup`` with ``--flag value`` pairs appended to ``name``'s arguments (booleans as --x / --no-x)."""
-    extra: list[str] = []
-    for key, value in flags.items():
-        flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
-            extra.append(flag if value else "--no-" + flag[2:])
-        else:
-            extra += [flag, str(value)]
-    return setup.plus(name, *extra)

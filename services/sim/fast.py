@@ -38,11 +38,11 @@ from common.log import RateLimitedLog
 from common.messages import Instruction, Scores
 from common.scorer import ScorerStats, SectorModel, _scores_message
 from common.sectors import sector_yaws
-from services.base.safety import CommandGate
+from services.base.safety import ZERO, CommandGate
 from services.fusion.controller import ReflexController
 from services.sim import render
 from services.sim.experiment import EndRule, Run, Setup, StepResult, StepWatch, not_run
-from services.sim.robot import Twist
+from services.sim.scene import load_scene
 from services.sim.truth import LocalTruth
 
 log = logging.getLogger("sim.fast")
@@ -51,7 +51,7 @@ log = logging.getLogger("sim.fast")
 TICK_S = 0.005
 #: Simulated wall clock at t = 0 (ns): any realistic epoch; stamps only need to be positive.
 EPOCH_NS = 1_800_000_000 * 10**9
-STOP = Twist()
+STOP = ZERO  # the robot at rest
 
 
 @dataclass(frozen=True)
@@ -191,6 +191,7 @@ class FastSystem:
 
         self.setup = setup
         self.sim = setup.settings("sim")
+        self.scene = load_scene(self.sim.scene)
         self.fusion = setup.settings("fusion")
         self.base = setup.settings("base")
         self.perception = perception or Perception(setup)
@@ -208,7 +209,7 @@ class FastSystem:
         """One run: its steps in turn from the perturbed start of its seed."""
         from services.sim.rosio import encode_scan
 
-        world = self.sim.replace(seed=run.seed).world()
+        world = self.sim.world(scene=self.scene, seed=run.seed)
         renderer = render.renderer(world.scene, world.band_width, world.band_height)
         pixels = self.perception.needs_pixels
         blank = np.zeros((1, 1, 3), np.uint8)

@@ -145,14 +145,15 @@ def point_segment_distances(points: np.ndarray, segments: np.ndarray) -> np.ndar
     return np.hypot(d[..., 0], d[..., 1])
 
 
-def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+def points_in_polygon(points: np.ndarray, polygon: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
     """Whether each point ``(M, 2)`` lies strictly inside ``polygon`` (crossing number), shape ``(M,)``.
 
     Points on the boundary may come out either way; callers that need the
     boundary to count test :func:`point_segment_distances` as well.
+    ``edges``: the polygon's :func:`polygon_edges`, for a caller that keeps them.
     """
     pts = as_points(points)
-    edges = polygon_edges(polygon)
+    edges = polygon_edges(polygon) if edges is None else edges
     x0, y0 = edges[:, 0, 0][None], edges[:, 0, 1][None]
     x1, y1 = edges[:, 1, 0][None], edges[:, 1, 1][None]
     px, py = pts[:, 0:1], pts[:, 1:2]
@@ -322,27 +323,3 @@ def box_signed_distances(
     outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
     inside = np.minimum(np.maximum(qx, qy), 0.0)
     return outside + inside
-
-
-def circle_segments_gap(center: np.ndarray, radius_m: float, segments: np.ndarray) -> tuple[float, int]:
-    """Smallest gap (m) between a circle and the segments (negative: they overlap) and that segment's index."""
-    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
-    if len(seg) == 0:
-        return math.inf, -1
-    d = point_segment_distances(np.asarray(center, float)[None, :], seg)[0]
-    i = int(np.argmin(d))
-    return float(d[i]) - radius_m, i
-
-
-def circle_polygon_gap(center: np.ndarray, radius_m: float, polygon: np.ndarray) -> float:
-    """Gap (m) between a circle and a filled polygon: negative when they overlap (centre inside included)."""
-    c = np.asarray(center, dtype=np.float64)
-    gap, _ = circle_segments_gap(c, radius_m, polygon_edges(polygon))
-    if points_in_polygon(c[None, :], polygon)[0]:
-        return -radius_m - (gap + radius_m)  # inside: as deep as the boundary is far
-    return gap
-
-
-def circle_overlaps_polygon(center: np.ndarray, radius_m: float, polygon: np.ndarray) -> bool:
-    """Whether a circle overlaps a filled polygon (touching, gap 0, does not count)."""
-    return circle_polygon_gap(center, radius_m, polygon) < 0.0

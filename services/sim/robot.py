@@ -31,30 +31,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Protocol
 
 from common.sectors import wrap_angle
+from services.base.safety import Command as TwistLike  # what step() reads from a command
+from services.base.safety import Twist  # the command the robot receives, as the base sends it
+from services.fusion.logic import DRIVES
 from services.sim.scene import Obstacle, Scene
 
-DRIVES = ("diff", "omni")
+__all__ = ["DRIVES", "PHYSICS_HZ", "RobotLimits", "RobotState", "Twist", "TwistLike", "step"]
+
 PHYSICS_HZ = 50.0
-
-
-class TwistLike(Protocol):
-    """What :func:`step` reads from a command."""
-
-    linear_x_mps: float
-    linear_y_mps: float
-    angular_z_radps: float
-
-
-@dataclass(frozen=True)
-class Twist:
-    """A planar velocity command in the robot frame (REP-103)."""
-
-    linear_x_mps: float = 0.0
-    linear_y_mps: float = 0.0
-    angular_z_radps: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -171,7 +157,7 @@ def step(
 
 def _substep(state, target, h, scene, radius, limits) -> tuple[RobotState, Obstacle | None]:
     new = _advance(state, target, h, limits)
-    gap_new, what = scene.clearance(new.x_m, new.y_m)
+    gap_new, _ = scene.clearance(new.x_m, new.y_m)
     if gap_new >= radius:
         return new, None
     gap_now, _ = scene.clearance(state.x_m, state.y_m)

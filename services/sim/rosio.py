@@ -17,10 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.messages import MessageError
 from services.base.ros import LASER_SCAN, ODOMETRY, TWIST, Ros1Codec
 from services.sim.lidar import LaserScan
-from services.sim.robot import Twist
 from services.sim.world import Odometry
 
 
@@ -113,16 +111,3 @@ def encode_odom(
     )
     return codec.serialize(msg, ODOMETRY)
 
-
-def decode_twist(codec: Ros1Codec, payload: bytes) -> Twist:
-    """The planar part of a ``geometry_msgs/Twist`` (linear x, y and angular z); MessageError if it is not one."""
-    if len(payload) != 48:  # six float64: a Twist has no other size in ROS 1
-        raise MessageError(f"{TWIST}: {len(payload)} bytes, a Twist is 48")
-    try:
-        msg = codec.deserialize(payload, TWIST)
-    except Exception as exc:  # rosbags raises several kinds; all mean "not a Twist"
-        raise MessageError(f"{TWIST}: does not deserialise ({type(exc).__name__}: {exc})") from None
-    values = (float(msg.linear.x), float(msg.linear.y), float(msg.angular.z))
-    if not all(math.isfinite(v) for v in values):
-        raise MessageError(f"{TWIST}: not finite {values}")
-    return Twist(*values)

@@ -227,7 +227,7 @@ class Scene:
     @cached_property
     def obstacle_segments(self) -> np.ndarray:
         """Walls and every solid's footprint edges ``(S, 2, 2)``: what the laser sees in its plane."""
-        parts = [geo.polygon_edges(self.room)] + [geo.polygon_edges(s.corners) for s in self.solids]
+        parts = [self.wall_segments] + [geo.polygon_edges(s.corners) for s in self.solids]
         return _readonly(np.concatenate(parts, axis=0))
 
     def clearance(self, x: float, y: float) -> tuple[float, Obstacle]:
@@ -239,7 +239,7 @@ class Scene:
         p = np.array([[x, y]], dtype=np.float64)
         walls = geo.point_segment_distances(p, self.wall_segments)[0]
         w = int(np.argmin(walls))
-        best = float(walls[w]) if geo.points_in_polygon(p, self.room)[0] else -float(walls[w])
+        best = float(walls[w]) if geo.points_in_polygon(p, self.room, self.wall_segments)[0] else -float(walls[w])
         what = Obstacle("wall", w, f"room[{w}]-room[{(w + 1) % len(self.room)}]")
         if self.solids:
             centers, halves, yaws = self._solid_arrays

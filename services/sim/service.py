@@ -39,17 +39,18 @@ from common.keys import SIM_TRUTH
 from common.messages import ENCODINGS, Frame
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
+from services.base.safety import ZERO, Twist
 from services.sim import render
 from services.sim.lidar import LaserModel
-from services.sim.robot import DRIVES, Twist
-from services.sim.scene import SceneError, load_scene
+from services.sim.robot import DRIVES
+from services.sim.scene import Scene, SceneError, load_scene
 from services.sim.world import World
 
 log = logging.getLogger("sim")
 
 #: Longest physics step taken at once (s): a stalled loop does not teleport the robot.
 MAX_STEP_S = 0.1
-STOP = Twist()
+STOP = ZERO  # the robot at rest
 
 
 @dataclass(frozen=True)
@@ -97,11 +98,16 @@ class Settings(_Base):
     def laser(self) -> LaserModel:
         return LaserModel(noise_std_m=self.laser_noise_m, rate_hz=self.scan_rate_hz)
 
-    def world(self) -> World:
-        """A fresh :class:`World` of these settings: what the service and the fast evaluation both run."""
+    def world(self, scene: Scene | None = None, seed: int | None = None) -> World:
+        """A fresh :class:`World` of these settings: what the service and the fast evaluation both run.
+
+        ``scene`` (this setting's scene, already loaded) and ``seed`` serve a caller
+        that makes one world per run: the file is parsed once, and the renderer
+        cache (keyed by the scene) keeps its renderer.
+        """
         return World(
-            load_scene(self.scene),
-            seed=self.seed,
+            scene if scene is not None else load_scene(self.scene),
+            seed=self.seed if seed is None else seed,
             drive=self.drive,
             start_perturbation=self.start_perturbation,
             laser=self.laser(),
@@ -128,7 +134,7 @@ class Simulator:
             odom_topic=settings.odom_topic,
         )
         self.renderer = render.renderer(world.scene, world.band_width, world.band_height)
-        decode = lambda payload: rosio.decode_twist(self.codec, payload)  # noqa: E731 (runs on zenoh's threads)
+        decode = self.codec.decode_twist  # runs on zenoh's threads
         self.commands = [bus.subscribe_latest(k, decode) for k in self.keys.cmd_vel]
         self.frames = bus.publisher(bus.keys.frames_equirect, Traffic.DATA)
         self.truth = bus.publisher(bus.keys.key(SIM_TRUTH), Traffic.DATA)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from common.bus import ZenohBus
-from common.cliparse import Command, Parser, usage_error
+from common.cliparse import Command, Parser, positive_number, usage_error
 from common.keys import Keys
 from common.log import RateLimitedLog, add_log_arguments, log_options, setup_logging
 from common.keys import SIM_TRUTH
@@ -103,7 +103,7 @@ def main(argv: Sequence[str], prog: str) -> int:
     parser.add_argument("--save", type=Path, metavar="FILE.rrd", help="record to this file instead of opening a viewer")
     parser.add_argument("--headless", action="store_true", help=f"no display: save (to --save, or {DEFAULT_SAVE})")
     parser.add_argument("--scene", help="draw this simulated scene from above (a shipped name or a file)")
-    parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: Ctrl-C)")
+    parser.add_argument("--duration-s", type=positive_number(86400), default=None, help="stop after this long (default: Ctrl-C)")
     add_bus_arguments(parser)
     add_log_arguments(parser, formats=False)
     args = parser.parse_args(argv)
@@ -113,8 +113,6 @@ def main(argv: Sequence[str], prog: str) -> int:
         level, _ = log_options(args)
     except (BusConfigError, ValueError) as exc:
         usage_error(prog, str(exc))
-    if args.duration_s is not None and not 0 < args.duration_s <= 86400:
-        usage_error(prog, f"--duration-s {args.duration_s}: outside (0, 86400]")
     save = args.save or (Path(DEFAULT_SAVE) if args.headless or not has_display() else None)
     if save is not None and (save.is_dir() or not save.parent.is_dir()):
         usage_error(prog, f"--save {save}: not a file in an existing folder")

@@ -11,6 +11,8 @@ from services.detic.backend import looks_local
 
 #: Where the zero-shot classifier's text embeddings come from (``--detic-classifier``).
 CLASSIFIERS = ("clip", "detic")
+#: open_clip's name for CLIP ViT-B/32 as OpenAI trained it (QuickGELU): Detic's text encoder's architecture.
+CLIP_ARCHITECTURE = "ViT-B-32-quickgelu"
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,6 @@ class DeticConfig(Settings):
             from services.clip.weights import ModelLoadError, resolve_weights  # light: no torch
 
             try:
-                resolve_weights(self.clip_pretrained, "ViT-B-32-quickgelu")
+                resolve_weights(self.clip_pretrained, CLIP_ARCHITECTURE)
             except ModelLoadError as exc:
                 raise SettingsError(f"clip_pretrained: {str(exc).replace('--clip-pretrained', '--detic-clip-pretrained')}") from None

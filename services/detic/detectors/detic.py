@@ -46,6 +46,7 @@ import numpy as np
 
 from common.runtime import resolve_device, resolve_precision
 from services.detic.backend import BandDetections, ModelUnavailable, select_detections
+from services.detic.detectors.configuration_detic import CLIP_ARCHITECTURE
 from services.detic.vocabulary import Vocabulary
 
 if TYPE_CHECKING:
@@ -55,8 +56,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("detic.detectron2")
 
 DEFAULT_PROMPT = "a {}"  # Detic's prompt (``get_clip_embeddings(vocabulary, prompt='a ')``)
-#: open_clip's name for CLIP ViT-B/32 as OpenAI trained it (QuickGELU): Detic's text encoder's architecture.
-CLIP_ARCHITECTURE = "ViT-B-32-quickgelu"
 
 INSTALL_HINT = """\
 the 'detic' detector needs detectron2 and Detic, which are not on PyPI. In this project:
