@@ -231,7 +231,6 @@ async def test_detic_service_scores_a_band_over_zenoh_with_the_sentence_rule(det
     from services.detic.vocabulary import lvis_v1
     from tests.helpers import (
         LineReader,
-        Proc,
         band_frame,
         free_port,
         hold_instruction,
@@ -239,6 +238,7 @@ async def test_detic_service_scores_a_band_over_zenoh_with_the_sentence_rule(det
         stop_and_check,
         wait_for,
     )
+    from tests.test_detic_service import detic_service
 
     config_file, weights = detic_r18
     port = free_port()
@@ -246,18 +246,14 @@ async def test_detic_service_scores_a_band_over_zenoh_with_the_sentence_rule(det
         keys = bus.keys
         scores = bus.subscribe_queued(keys.scores_detic, Scores.decode, depth=64)
         detections = bus.subscribe_queued(keys.detections_detic, Detections.decode, depth=64)
-        proc = Proc.service(
-            "detic",
+        proc = detic_service(
             port,
             "--detector", "detic",
             "--detic-config", config_file,
             "--detic-weights", weights,
             "--detic-clip-pretrained", "random",
             "--detic-score-threshold", str(THRESHOLD),
-            "--device", "cpu",
             "--threads", "2",
-            "--max-rate-hz", "50",
-            env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
         )  # fmt: skip
         out = LineReader(proc)
         try:

@@ -46,6 +46,14 @@ START_TIMEOUT_S = 90.0  # imports and model loads on a shared 2-core machine
 STOP_WINDOW_S = 1.5  # how long frames are sent, and no score may come, under the stop instruction
 
 
+OFFLINE = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+
+
+def detic_service(port: int, *args: str) -> Proc:
+    """The detic service on the CPU, offline, at up to 50 Hz, with ``args`` (the detector and its model)."""
+    return Proc.service("detic", port, *args, "--device", "cpu", "--max-rate-hz", "50", env=OFFLINE)
+
+
 @pytest.mark.timeout(240)
 async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
     port = free_port()
@@ -53,15 +61,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
         keys = bus.keys
         scores = bus.subscribe_queued(keys.scores_detic, Scores.decode, depth=256)
         detections = bus.subscribe_queued(keys.detections_detic, Detections.decode, depth=256)
-        proc = Proc.service(
-            "detic",
-            port,
-            "--owlvit-model", str(tiny_owlvit),
-            "--device", "cpu",
-            "--threads", "1",
-            "--max-rate-hz", "50",
-            env={"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"},
-        )  # fmt: skip
+        proc = detic_service(port, "--owlvit-model", str(tiny_owlvit), "--threads", "1")
         out = LineReader(proc)
         try:
             seq = 0

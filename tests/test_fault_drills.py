@@ -218,6 +218,10 @@ def first_of(items: list[Any], pred: Callable[[Any], bool]) -> Any | None:
 # -- the simulated system --------------------------------------------------------------------------
 
 
+#: Fusion tracking on both scorers.
+ALL_TRACKING = lambda v: v.mode == "all" and v.reason == "track"  # noqa: E731
+
+
 class Rig:
     """The router and the simulated system as processes, and the observer's session."""
 
@@ -273,6 +277,15 @@ class Rig:
     def check(self) -> None:
         self.procs.check()
         assert self.router is not None and self.router.returncode is None, "the router died"
+
+    async def first_velocity(
+        self, since_ns: int, pred: Callable[[Velocity], bool], timeout: float, what: str, *, check: bool = True
+    ) -> Velocity:
+        """Fusion's first command stamped after ``since_ns`` that ``pred`` accepts (AssertionError naming ``what``
+        after ``timeout`` s); with ``check``, every process is checked alive while waiting."""
+        return await first(
+            lambda: first_of(velocities_after(self.velocity, since_ns), pred), timeout, what, self.check if check else None
+        )
 
     def log(self, name: str) -> str:
         return self.procs.log_path(name).read_text(errors="replace")
@@ -387,10 +400,7 @@ async def test_clip_killed_fusion_falls_back_to_detic_and_all_resumes_on_restart
     log_start = len(rig.log("fusion"))
     t_kill = time.time_ns()
     rig.signal("clip", signal.SIGKILL)
-    fallback = await first(
-        lambda: first_of(velocities_after(rig.velocity, t_kill), lambda v: v.mode != "all"),
-        STALE_S + 3.0, "fusion leaves mode all", rig.check,
-    )  # fmt: skip
+    fallback = await rig.first_velocity(t_kill, lambda v: v.mode != "all", STALE_S + 3.0, "fusion leaves mode all")
     figures["kill -> fallback (s)"] = (fallback.stamp_ns - t_kill) / 1e9
     assert fallback.mode == "all:detic" and fallback.reason == "track", fallback
     assert (fallback.stamp_ns - t_kill) / 1e9 <= STALE_S + FUSION_PERIOD_S + SLACK_S, figures
@@ -401,17 +411,13 @@ async def test_clip_killed_fusion_falls_back_to_detic_and_all_resumes_on_restart
         lambda: "clip stale, falling back to detic" in rig.log("fusion")[log_start:], 5.0, "fusion logs the fallback"
     )
     # On Detic alone the robot still drives toward the refrigerator it detects.
-    await first(
-        lambda: first_of(velocities_after(rig.velocity, fallback.stamp_ns), lambda v: v.mode == "all:detic" and v.linear_x_mps > 0),
-        5.0, "driving on Detic alone",
-    )  # fmt: skip
+    await rig.first_velocity(
+        fallback.stamp_ns, lambda v: v.mode == "all:detic" and v.linear_x_mps > 0, 5.0, "driving on Detic alone", check=False
+    )
 
     t_restart = time.time_ns()
     await rig.start("clip")
-    again = await first(
-        lambda: first_of(velocities_after(rig.velocity, t_restart), lambda v: v.mode == "all" and v.reason == "track"),
-        90.0, "mode all again after CLIP's restart", rig.check,
-    )  # fmt: skip
+    again = await rig.first_velocity(t_restart, ALL_TRACKING, 90.0, "mode all again after CLIP's restart")
     figures["restart -> mode all (s)"] = (again.stamp_ns - t_restart) / 1e9
     await wait_for(lambda: "clip" in rig.live(), 10.0, "clip's token")
     print(figures_line("drill 1: CLIP killed", figures))
@@ -426,10 +432,7 @@ async def test_both_scorers_killed_commands_zero_within_stale_after(rig: Rig):
     t_mono, t_kill = time.monotonic(), time.time_ns()
     rig.signal("clip", signal.SIGKILL)
     rig.signal("detic", signal.SIGKILL)
-    zero = await first(
-        lambda: first_of(velocities_after(rig.velocity, t_kill), lambda v: v.is_zero),
-        STALE_S + 3.0, "fusion commands zero", rig.check,
-    )  # fmt: skip
+    zero = await rig.first_velocity(t_kill, lambda v: v.is_zero, STALE_S + 3.0, "fusion commands zero")
     figures["kill -> fusion commands zero (s)"] = (zero.stamp_ns - t_kill) / 1e9
     assert zero.reason == "stale", zero
     assert (zero.stamp_ns - t_kill) / 1e9 <= STALE_S + FUSION_PERIOD_S + SLACK_S, figures
@@ -549,10 +552,9 @@ async def test_one_scorer_frozen_fusion_falls_back_and_all_resumes(rig: Rig):
     t_stop = time.time_ns()
     rig.signal("clip", signal.SIGSTOP)
     try:
-        fallback = await first(
-            lambda: first_of(velocities_after(rig.velocity, t_stop), lambda v: v.mode != "all"),
-            STALE_S + 2.5, "fusion leaves mode all",
-        )  # fmt: skip
+        fallback = await rig.first_velocity(
+            t_stop, lambda v: v.mode != "all", STALE_S + 2.5, "fusion leaves mode all", check=False
+        )
         figures["freeze -> fallback (s)"] = (fallback.stamp_ns - t_stop) / 1e9
         assert fallback.mode == "all:detic" and fallback.reason == "track" and fallback.linear_x_mps > 0, fallback
         assert (fallback.stamp_ns - t_stop) / 1e9 <= STALE_S + FUSION_PERIOD_S + SLACK_S, figures
@@ -560,10 +562,7 @@ async def test_one_scorer_frozen_fusion_falls_back_and_all_resumes(rig: Rig):
     finally:
         t_cont = time.time_ns()
         rig.signal("clip", signal.SIGCONT)
-    again = await first(
-        lambda: first_of(velocities_after(rig.velocity, t_cont), lambda v: v.mode == "all" and v.reason == "track"),
-        10.0, "mode all again", rig.check,
-    )  # fmt: skip
+    again = await rig.first_velocity(t_cont, ALL_TRACKING, 10.0, "mode all again")
     figures["thaw -> mode all (s)"] = (again.stamp_ns - t_cont) / 1e9
     print(figures_line("drill 4a: CLIP frozen 3 s", figures))
     assert figures["thaw -> mode all (s)"] <= 2.0, figures
@@ -576,10 +575,7 @@ async def test_both_scorers_frozen_fusion_stops_driving_and_resumes(rig: Rig):
     rig.signal("clip", signal.SIGSTOP)
     rig.signal("detic", signal.SIGSTOP)
     try:
-        zero = await first(
-            lambda: first_of(velocities_after(rig.velocity, t_stop), lambda v: v.is_zero),
-            STALE_S + 2.5, "fusion commands zero",
-        )  # fmt: skip
+        zero = await rig.first_velocity(t_stop, lambda v: v.is_zero, STALE_S + 2.5, "fusion commands zero", check=False)
         figures["freeze -> fusion commands zero (s)"] = (zero.stamp_ns - t_stop) / 1e9
         assert zero.reason == "stale", zero
         rest = await first(
@@ -593,10 +589,7 @@ async def test_both_scorers_frozen_fusion_stops_driving_and_resumes(rig: Rig):
         t_cont = time.time_ns()
         rig.signal("clip", signal.SIGCONT)
         rig.signal("detic", signal.SIGCONT)
-    track = await first(
-        lambda: first_of(velocities_after(rig.velocity, t_cont), lambda v: v.reason == "track" and v.linear_x_mps > 0),
-        10.0, "fusion drives again", rig.check,
-    )  # fmt: skip
+    track = await rig.first_velocity(t_cont, lambda v: v.reason == "track" and v.linear_x_mps > 0, 10.0, "fusion drives again")
     figures["thaw -> fusion drives (s)"] = (track.stamp_ns - t_cont) / 1e9
     moving = await first(lambda: rig.moving(t_cont), 10.0, "the robot moving again", rig.check)
     figures["thaw -> robot at speed (s)"] = (moving.frame_stamp_ns - t_cont) / 1e9
@@ -635,10 +628,7 @@ async def test_instructions_missed_while_the_scorers_are_frozen_reach_them_after
     figures["instruction ids held just after the thaw (behind the newest)"] = sorted(
         report["last_id"] - r.msg.id for r in held
     )
-    track = await first(
-        lambda: first_of(velocities_after(rig.velocity, t_cont), lambda v: v.mode == "all" and v.reason == "track"),
-        10.0, "fusion tracks on both scorers again", rig.check,
-    )  # fmt: skip
+    track = await rig.first_velocity(t_cont, ALL_TRACKING, 10.0, "fusion tracks on both scorers again")
     figures["thaw -> both scorers on the newest instruction, mode all (s)"] = (track.stamp_ns - t_cont) / 1e9
     print(figures_line("drill 4c: instructions missed while the scorers are frozen", figures))
 
