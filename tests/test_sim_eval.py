@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 
 from services.sim import evaluate
+from services.sim.demo import summary_line
+from services.sim.experiment import StepResult
 from tests.helpers import REPO, endpoint, free_port
 
 SCHEMA = {
@@ -147,6 +149,27 @@ def demo(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
+def _result(end: str, trajectory: list[tuple[float, float, float, float]]) -> StepResult:
+    return StepResult("Go to the kitchen", "all", 0, 0, 3.0, 0.38, True, False, 60.0, 3.2, end, trajectory=trajectory)
+
+
+def test_demo_summary_says_how_the_step_ended():
+    stopped = _result("stopped", [(0.0, 0.0, 0.0, 0.0), (16.0, 0.67, 0.24, 1.0)])
+    assert summary_line(stopped) == (
+        "demo: 'Go to the kitchen': stopped at (0.67, 0.24) m, 0.38 m from the target (within its 0.5 m radius), "
+        "after 60.0 s, no collision"
+    )
+    # blocked at the goal and still turning (0.07 rad/s) for the last 2 s: not at rest, but not travelling either
+    turning = [(0.0, 0.0, 0.0, 0.0)] + [(50.0 + 0.1 * k, 0.67, 0.24, 1.0 + 0.007 * k) for k in range(101)]
+    assert "stopped at" not in summary_line(_result("timeout", turning))
+    assert ": at (0.67, 0.24) m, turning in place, when time ran out, 0.38 m" in summary_line(_result("timeout", turning))
+    driving = [(0.0, 0.0, 0.0, 0.0)] + [(50.0 + 0.1 * k, 0.3 * 0.1 * k, 0.24, 1.0) for k in range(101)]
+    assert ": at (3.00, 0.24) m when time ran out, 0.38 m" in summary_line(_result("timeout", driving))
+    # never engaged (no yaw change, no travel): no claim about turning
+    still = [(0.0, 0.0, 0.0, 0.0), (58.0, 0.67, 0.24, 1.0), (60.0, 0.67, 0.24, 1.0)]
+    assert ": at (0.67, 0.24) m when time ran out" in summary_line(_result("timeout", still))
+
+
 RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent))
 #: What the demo's Rerun view must hold: the band with its overlays, the bars, the decision, the room from above.
 DEMO_ENTITIES = ("/band", "/band/sectors", "/band/detections", "/sectors/a_clip", "/sectors/a_detic", "/sectors/e",
@@ -162,7 +185,13 @@ def test_demo_headless_on_the_shipped_scene(tmp_path):
     lines = done.stdout.strip().splitlines()
     assert lines[0].startswith("demo: perception: the simulation stand-ins") and "HF_HUB_OFFLINE" in lines[0]
     last = lines[-1]
-    assert last.startswith("demo: 'Go to the kitchen': stopped at (") and "m from the target" in last
+    # Blocked at the kitchen the robot may keep turning toward its best direction (rotation stays allowed while
+    # blocked) and so never count as at rest: then the run ends at --timeout-s, turning in place. Either way it is
+    # at the kitchen.
+    assert last.startswith("demo: 'Go to the kitchen': stopped at (") or (
+        last.startswith("demo: 'Go to the kitchen': at (") and "m, turning in place, when time ran out" in last
+    ), last
+    assert "m from the target (within its 0.5 m radius)" in last, last
     assert last.endswith("no collision") and " after " in last
     assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # --headless: the Rerun view (reflexnav view, its own process) saved beside the PNG, and rerun loads it back

@@ -11,7 +11,9 @@ command holds on ``--listen`` (``tcp/127.0.0.1:7447``). The scorers warm up
 with the e-stop engaged, then the instruction is given and the robot drives
 until it has not moved for 2 s, collides, or ``--timeout-s`` passes. Each
 instruction ends with one line: where the robot stopped, how far from the
-target, after how long, whether it collided. ``DIR/trajectory.png`` shows
+target, after how long, whether it collided (or, when time ran out with
+the robot blocked and still turning toward its best direction, that it was
+turning in place). ``DIR/trajectory.png`` shows
 the path (``--out``, default ``demo-out``); the services' logs are in
 ``DIR/logs/``. The run is also watched by ``reflexnav view`` (Rerun: the
 band with the sector boundaries and detections, a_clip, a_detic and e per
@@ -189,9 +191,12 @@ def steps_for(scene: Scene, instruction: str | None) -> list[Step]:
 
 def summary_line(result: StepResult, prefix: str = "demo") -> str:
     x, y = result.trajectory[-1][1], result.trajectory[-1][2]
-    where = (
-        f"stopped at ({x:.2f}, {y:.2f}) m" if result.end != "timeout" else f"at ({x:.2f}, {y:.2f}) m when time ran out"
-    )
+    if result.end != "timeout":
+        where = f"stopped at ({x:.2f}, {y:.2f}) m"
+    elif _turning_in_place(result.trajectory):
+        where = f"at ({x:.2f}, {y:.2f}) m, turning in place, when time ran out"
+    else:
+        where = f"at ({x:.2f}, {y:.2f}) m when time ran out"
     if math.isfinite(result.final_error_m):
         reached = "within" if result.final_error_m <= result.success_radius else "outside"
         target = f"{result.final_error_m:.2f} m from the target ({reached} its {result.success_radius:g} m radius)"
@@ -199,6 +204,17 @@ def summary_line(result: StepResult, prefix: str = "demo") -> str:
         target = "no target (the scene has no task with this instruction)"
     collided = "collided" if result.collided else "no collision"
     return f"{prefix}: {result.instruction!r}: {where}, {target}, after {result.time_s:.1f} s, {collided}"
+
+
+def _turning_in_place(trajectory: Sequence[tuple[float, float, float, float]], rule: EndRule = EndRule()) -> bool:
+    """Blocked short of its goal, the robot may keep turning toward its best direction (rotation stays allowed):
+    it has not travelled over the last ``still_s`` but its heading has moved, so it never counts as at rest."""
+    t_end, x, y, _ = trajectory[-1]
+    recent = [p for p in trajectory if p[0] >= t_end - rule.still_s]
+    if len(recent) < 2 or trajectory[0][0] > t_end - rule.still_s:
+        return False
+    still = all(math.hypot(p[1] - x, p[2] - y) <= rule.still_m for p in recent)
+    return still and max(abs(math.remainder(p[3] - recent[0][3], math.tau)) for p in recent) > rule.still_rad
 
 
 def plot_trajectory(scene: Scene, results: Sequence[StepResult], path: Path, title: str) -> Path:
