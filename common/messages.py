@@ -6,6 +6,14 @@ off the wire. Each map carries the schema version ``v``; unknown extra fields
 are ignored (a newer producer may add some), missing or malformed ones are a
 :class:`MessageError` naming the field. Decoding never raises anything else.
 
+Each field's check also declares, where it can, the same rule as a msgspec
+type (``Annotated[float, Meta(ge=, le=)]`` and so on). From those a message
+class gets a msgspec decoder that parses and validates a payload in one pass
+in C, several times faster than the checks in Python; a payload it refuses
+for any reason goes through the checks in Python, which decide and name the
+problem. So a decode accepts exactly what the checks accept, with their
+error messages, and construction in code is validated by the same checks.
+
 Units live in field names (REP-103, SI): ``_m``, ``_mps``, ``_radps``,
 ``_rad``, ``_ns``, ``_ms``.
 """
@@ -16,9 +24,10 @@ import dataclasses
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Iterator, Self, Sequence
+from typing import Annotated, Any, Callable, ClassVar, Iterator, Literal, Self, Sequence
 
 import msgpack
+import msgspec
 import numpy as np
 
 from common import keys as _keys
@@ -49,6 +58,15 @@ class MessageError(ValueError):
 
 Check = Callable[[str, Any], Any]
 
+#: A check's msgspec type (``check.spec``): it must accept only values the check accepts, and decode them to
+#: what the check returns. A check without one is run in Python on whatever msgspec decoded for the field.
+_NO_SPEC = Any
+
+
+def _spec(check: Check, spec: Any) -> Check:
+    check.spec = spec  # type: ignore[attr-defined]
+    return check
+
 
 def _fail(name: str, why: str) -> MessageError:
     return MessageError(f"{name}: {why}")
@@ -63,7 +81,7 @@ def _int_check(lo: int, hi: int) -> Check:
             raise _fail(name, f"{x} outside [{lo}, {hi}]")
         return x
 
-    return check
+    return _spec(check, Annotated[int, msgspec.Meta(ge=lo, le=hi)])
 
 
 def _float_value(name: str, x: Any, lo: float, hi: float, allow_inf: bool = False) -> float:
@@ -77,8 +95,13 @@ def _float_value(name: str, x: Any, lo: float, hi: float, allow_inf: bool = Fals
     return x
 
 
+def _float_spec(lo: float, hi: float) -> Any:
+    """Finite, in [lo, hi]: NaN fails ``ge`` and an infinity one of the bounds, as in :func:`_float_value`."""
+    return Annotated[float, msgspec.Meta(ge=lo, le=hi)]
+
+
 def _float_check(lo: float = -1e12, hi: float = 1e12) -> Check:
-    return lambda name, x: _float_value(name, x, lo, hi)
+    return _spec(lambda name, x: _float_value(name, x, lo, hi), _float_spec(lo, hi))
 
 
 def _str_value(name: str, x: Any, max_len: int, choices: tuple[str, ...] | None) -> str:
@@ -91,14 +114,23 @@ def _str_value(name: str, x: Any, max_len: int, choices: tuple[str, ...] | None)
     return x
 
 
+def _str_spec(max_len: int, choices: tuple[str, ...] | None = None) -> Any:
+    if choices is not None:
+        return Literal[tuple(c for c in choices if len(c) <= max_len)]  # type: ignore[valid-type]
+    return Annotated[str, msgspec.Meta(max_length=max_len)]  # characters, as len() counts them
+
+
 def _str_check(max_len: int, choices: tuple[str, ...] | None = None) -> Check:
-    return lambda name, x: _str_value(name, x, max_len, choices)
+    return _spec(lambda name, x: _str_value(name, x, max_len, choices), _str_spec(max_len, choices))
 
 
 def _bool_check(name: str, x: Any) -> bool:
     if not isinstance(x, (bool, np.bool_)):
         raise _fail(name, f"expected a boolean, got {type(x).__name__}")
     return bool(x)
+
+
+_spec(_bool_check, bool)
 
 
 def _seq(name: str, x: Any, max_len: int) -> tuple | np.ndarray:
@@ -130,7 +162,9 @@ def _floats_check(max_len: int, lo: float = -1e12, hi: float = 1e12, allow_inf: 
             return tuple(x)
         return tuple(_float_value(f"{name}[{i}]", v, lo, hi, allow_inf) for i, v in enumerate(x))
 
-    return check
+    # "finite in [lo, hi] or +inf" is not one msgspec bound: such a sequence is checked in Python
+    spec = _NO_SPEC if allow_inf else Annotated[tuple[_float_spec(lo, hi), ...], msgspec.Meta(max_length=max_len)]
+    return _spec(check, spec)
 
 
 def _strs_check(max_len: int, item_len: int) -> Check:
@@ -140,7 +174,7 @@ def _strs_check(max_len: int, item_len: int) -> Check:
             return tuple(x)
         return tuple(_str_value(f"{name}[{i}]", v, item_len, None) for i, v in enumerate(x))
 
-    return check
+    return _spec(check, Annotated[tuple[_str_spec(item_len), ...], msgspec.Meta(max_length=max_len)])
 
 
 def _rows(name: str, x: Any, max_rows: int, width: int, what: str) -> Iterator[tuple[str, Sequence[Any]]]:
@@ -163,6 +197,9 @@ def _boxes_check(name: str, x: Any) -> tuple[tuple[float, float, float, float], 
             raise _fail(where, f"corners out of order ({x0}, {y0}, {x1}, {y1})")
         out.append((x0, y0, x1, y1))
     return tuple(out)
+
+
+_spec(_boxes_check, _NO_SPEC)  # corner order is a rule across items: checked in Python
 
 
 def _field(check: Check, default: Any = dataclasses.MISSING) -> Any:
@@ -213,7 +250,21 @@ class Message:
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
-        """Parse and validate ``payload``; raises only :class:`MessageError`."""
+        """Parse and validate ``payload``; raises only :class:`MessageError`.
+
+        msgspec's decoder first (one pass in C); whatever it refuses, the checks in Python decide and name.
+        """
+        wire = _WIRE.get(cls) or _Wire.of(cls)
+        if len(payload) <= MAX_PAYLOAD_BYTES and _map_len_at_most(payload, _MAX_MAP_LEN):
+            try:
+                return wire.decode(payload)
+            except Exception:  # noqa: BLE001 - refused (or anything else): the checks below say why, or accept it
+                pass
+        return cls.decode_checked(payload)
+
+    @classmethod
+    def decode_checked(cls, payload: bytes | bytearray | memoryview) -> Self:
+        """:meth:`decode` by the checks in Python alone: the reference the msgspec path must agree with."""
         name = cls.__name__
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise MessageError(f"{name}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
@@ -226,7 +277,7 @@ class Message:
                 max_bin_len=MAX_PAYLOAD_BYTES,
                 max_str_len=MAX_SENTENCE_CHARS * 4 * MAX_SECTORS,
                 max_array_len=max(MAX_SCAN_RAYS, MAX_DETECTIONS),
-                max_map_len=64,
+                max_map_len=_MAX_MAP_LEN,
                 max_ext_len=0,
             )
         except Exception as exc:  # msgpack raises a zoo of types; all mean "not our message"
@@ -256,6 +307,67 @@ class Message:
             raise MessageError(f"{name}: invalid ({type(exc).__name__}: {exc})") from None
 
 
+_MAX_MAP_LEN = 64
+
+
+def _map_len_at_most(payload: bytes | bytearray | memoryview, most: int) -> bool:
+    """Is ``payload`` a msgpack map of at most ``most`` entries (by its first bytes)?"""
+    if not payload:
+        return False
+    first = payload[0]
+    if 0x80 <= first <= 0x8F:
+        return first - 0x80 <= most
+    if first == 0xDE and len(payload) >= 3:
+        return int.from_bytes(payload[1:3], "big") <= most
+    if first == 0xDF and len(payload) >= 5:
+        return int.from_bytes(payload[1:5], "big") <= most
+    return False
+
+
+class _Wire:
+    """A message class's msgspec decoder, made from its fields' checks, and the message from what it decodes.
+
+    A field whose check declares a msgspec type (``check.spec``) is validated by msgspec; one without is
+    decoded as any msgpack value and run through its check. The class's cross-field rules (``_check``)
+    run as on construction. Built once per class.
+    """
+
+    def __init__(self, cls: type[Message]) -> None:
+        self.cls = cls
+        spec: list[tuple[Any, ...]] = [("v", Literal[cls.VERSION])]  # type: ignore[valid-type]
+        self.names: tuple[str, ...] = ()
+        self.in_python: list[tuple[str, Check]] = []
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            check = f.metadata["check"]
+            kind = getattr(check, "spec", _NO_SPEC)
+            spec.append((f.name, kind) if f.default is dataclasses.MISSING else (f.name, kind, f.default))
+            self.names += (f.name,)
+            if kind is _NO_SPEC:
+                self.in_python.append((f.name, check))
+        struct = msgspec.defstruct(f"{cls.__name__}Wire", spec, kw_only=True)
+        self._decoder = msgspec.msgpack.Decoder(struct)
+        self._astuple = msgspec.structs.astuple
+
+    @classmethod
+    def of(cls, message: type[Message]) -> _Wire:
+        wire = _WIRE[message] = cls(message)
+        return wire
+
+    def decode(self, payload: bytes | bytearray | memoryview) -> Any:
+        """The message, or any exception when msgspec or a check refuses (the caller then asks the checks)."""
+        values = self._astuple(self._decoder.decode(payload))
+        msg = object.__new__(self.cls)
+        fields = msg.__dict__  # a frozen dataclass: its fields are set here, as __init__ would
+        fields.update(zip(self.names, values[1:]))
+        for name, check in self.in_python:
+            fields[name] = check(name, fields[name])
+        msg._check()
+        return msg
+
+
+_WIRE: dict[type, _Wire] = {}
+
+
 def _buffer_check(max_len: int) -> Check:
     """Bytes-like pixels, kept as they are (a memoryview into a received payload stays a view: no copy)."""
 
@@ -270,7 +382,7 @@ def _buffer_check(max_len: int) -> Check:
             raise _fail(name, f"{len(x)} bytes, at most {max_len}")
         return x
 
-    return check
+    return _spec(check, _NO_SPEC)
 
 
 #: The first bytes of a frame payload (schema v2): "RX" + "F2".
@@ -656,6 +768,9 @@ def _runs_check(name: str, x: Any) -> tuple[tuple[int, int, int], ...]:
     return tuple(out)
 
 
+_spec(_runs_check, _NO_SPEC)
+
+
 def _ints_check(max_len: int, lo: int, hi: int) -> Check:
     item = _int_check(lo, hi)
 
@@ -663,7 +778,7 @@ def _ints_check(max_len: int, lo: int, hi: int) -> Check:
         x = _seq(name, x, max_len)
         return tuple(item(f"{name}[{i}]", v) for i, v in enumerate(x))
 
-    return check
+    return _spec(check, Annotated[tuple[item.spec, ...], msgspec.Meta(max_length=max_len)])  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)

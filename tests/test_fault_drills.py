@@ -798,6 +798,8 @@ async def test_a_200_mb_payload_is_refused_and_the_command_streams_keep_their_pe
 # -- 7. router, fusion and base stopped at the same instant ---------------------------------------------
 
 SHUTDOWN_RUNS = 10
+#: How long a service's process may outlive its liveliness token (interpreter teardown after the last put).
+TEARDOWN_S = 0.02
 
 
 def exited(pid: int) -> Callable[[], bool]:
@@ -847,9 +849,10 @@ async def _driving_then_stopped(
             stop()
             deadline = t_stop + 10.0
             while len(exits) < len(procs) and time.monotonic() < deadline:  # when each process exits
+                now = time.monotonic() - t_stop  # one instant per look: processes seen gone in one look tie
                 for name, done in procs.items():
                     if name not in exits and done():
-                        exits[name] = time.monotonic() - t_stop
+                        exits[name] = now
                 await asyncio.sleep(0.001)
             assert len(exits) == len(procs), f"still running 10 s after the signal: {set(procs) - set(exits)}"
             await asyncio.sleep(0.1)  # anything still in flight lands
@@ -897,7 +900,9 @@ async def test_router_fusion_and_base_stopped_at_once_the_last_command_is_zero()
     for _, figures in results:
         assert figures["exit codes"] == [0, 0, 0], figures
         at = figures["exited at (s)"]
-        assert at["router"] >= max(at["fusion"], at["base"]), f"the router stopped before a service: {figures}"
+        # The router waits until no service's liveliness token is left (common/launcher.py, _drain); a service
+        # undeclares its token after its last put, then its interpreter still tears down for a few ms.
+        assert at["router"] >= max(at["fusion"], at["base"]) - TEARDOWN_S, f"the router stopped before a service: {figures}"
 
 
 async def test_reflexnav_up_stopped_by_a_service_manager_stops_the_router_last_and_the_last_command_is_zero():

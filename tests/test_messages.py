@@ -216,3 +216,58 @@ def test_minus_infinity_is_refused_where_plus_infinity_is_allowed(as_array):
         Scan.decode(payload(VALID["scan"], ranges_m=[1.0, -math.inf]))
     ok = Scan(1, -1.0, 0.5, 0.05, 25.0, np.asarray([1.0, math.inf]) if as_array else [1.0, math.inf])
     assert ok.ranges_m == (1.0, math.inf)
+
+
+# -- the msgspec path agrees with the checks ------------------------------------------------------------
+def _outcome(decode, raw):
+    try:
+        return decode(raw)
+    except MessageError as exc:
+        return ("refused", str(exc))
+
+
+@pytest.mark.parametrize("name", sorted(set(VALID) - {"frame"}))
+@FUZZ
+@given(data=st.data())
+def test_fuzz_msgspec_path_accepts_exactly_what_the_checks_accept(name, data):
+    """Mutated fields through ``decode`` (msgspec first) and ``decode_checked`` (the checks alone): same answer."""
+    msg = VALID[name]
+    d = msg.to_dict()
+    fields = [f.name for f in dataclasses.fields(msg)] + ["v"]
+    for _ in range(data.draw(st.integers(1, 3))):
+        field = data.draw(st.sampled_from(fields))
+        if data.draw(st.booleans()):
+            d.pop(field, None)
+        else:
+            d[field] = data.draw(msgpack_values | st.floats(-1e13, 1e13) | st.integers(-5, 2**63 + 5))
+    raw = pack(type(msg), d)
+    fast, checked = _outcome(type(msg).decode, raw), _outcome(type(msg).decode_checked, raw)
+    assert fast == checked
+    if not isinstance(fast, tuple):
+        assert [type(getattr(fast, f.name)) for f in dataclasses.fields(fast)] == [
+            type(getattr(checked, f.name)) for f in dataclasses.fields(checked)
+        ]
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b"\x82\xa1v\x01\xa1z" + b"\x91" * 100_000 + b"\x01",  # nested past any recursion limit, in an unknown field
+        b"\x82\xa1v\x01\xa8x_m" + b"\x91" * 100_000 + b"\x01",  # and in a known one
+        b"\xde\x00\x41" + b"".join(msgpack.packb(f"k{i}") + b"\x00" for i in range(65)),  # 65 entries: over the map limit
+    ],
+    ids=["deep-unknown", "deep-known", "map-65"],
+)
+def test_hostile_payloads_are_refused_by_both_paths(raw):
+    with pytest.raises(MessageError):
+        Odom.decode(raw)
+    assert Odom.decode_checked.__func__ is not Odom.decode.__func__
+    with pytest.raises(MessageError):
+        Odom.decode_checked(raw)
+
+
+def test_a_valid_message_decodes_through_msgspec_without_the_checks(monkeypatch):
+    """The fast path is taken: a valid Scores decodes with every Python check made to fail."""
+    payload = VALID["scores"].encode()
+    monkeypatch.setattr(Scores, "decode_checked", classmethod(lambda cls, p: pytest.fail("took the checks' path")))
+    assert Scores.decode(payload) == VALID["scores"]
