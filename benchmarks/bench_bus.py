@@ -9,6 +9,9 @@ as the services run) in the same run, and reported with their ratio.
 * Round trip: a ~100-byte message to an echo process and back (raw: bytes
   echoed from zenoh's callback; adapter: a Velocity decoded, handed to the
   loop, re-encoded and published), median over many round trips.
+* Decode: a Velocity, a Scores of 8 sectors and a Scan of 662 rays (the
+  Fetch's), decoded and validated through ``decode`` (msgspec first) and
+  through the checks in Python alone (``decode_checked``), same run.
 * Throughput: 2000x500 rgb8 frames (3 MB) published as fast as possible;
   the sink counts what it receives (raw: bytes; adapter: Frame decoded and
   validated in a latest-only subscription, its image viewed); frames/s over
@@ -30,9 +33,9 @@ import time
 
 import numpy as np
 
-from benchmarks.common import Row
+from benchmarks.common import Row, median_time_s
 from common.bus import Traffic, ZenohBus
-from common.messages import Frame, FrameBuffer, Velocity
+from common.messages import Frame, FrameBuffer, Scan, Scores, Velocity
 from common.service import _run as run_loop
 from common.zconfig import BusOptions, zenoh_config
 
@@ -309,8 +312,32 @@ async def _measure(quick: bool) -> list[Row]:
     ]
 
 
+def _decode_rows(quick: bool) -> list[Row]:
+    """Decode + validate of typical payloads: ``decode`` (msgspec first) against the checks alone, same run."""
+    import math
+
+    yaws = tuple(math.pi - 2 * math.pi * (i + 0.5) / 8 for i in range(8))
+    samples = {
+        "Velocity": Velocity(1, 0.3, 0.0, -0.2, -0.4, "all", "track", 7),
+        "Scores, 8 sectors": Scores("ViT-B-32", 7, 1, 2, 3, yaws, (0.21,) * 8, (0.5,) * 8, compute_ms=4.2),
+        "Scan, 662 rays": Scan(1, -1.92, 0.0058, 0.05, 25.0, tuple(1.0 + (i % 50) / 10 for i in range(661)) + (math.inf,)),
+    }
+    n = 2000 if quick else 20000
+    rows = []
+    for name, msg in samples.items():
+        payload, cls = msg.encode(), type(msg)
+        fast = median_time_s(lambda: [cls.decode(payload) for _ in range(n // 20)], repeats=20) / (n // 20) * 1e6
+        checked = median_time_s(lambda: [cls.decode_checked(payload) for _ in range(n // 20)], repeats=20) / (n // 20) * 1e6
+        rows += [
+            Row(f"decode {name}, msgspec path", fast, "us", f"{len(payload)} bytes; common/messages.py decode"),
+            Row(f"decode {name}, the checks alone", checked, "us", "decode_checked: what decode was before msgspec"),
+            Row(f"decode {name}, checks / msgspec", checked / fast, "x", "same run"),
+        ]
+    return rows
+
+
 def run(quick: bool = False) -> list[Row]:
-    return run_loop(_measure(quick))
+    return _decode_rows(quick) + run_loop(_measure(quick))
 
 
 if __name__ == "__main__":

@@ -58,13 +58,17 @@ class MessageError(ValueError):
 
 Check = Callable[[str, Any], Any]
 
-#: A check's msgspec type (``check.spec``): it must accept only values the check accepts, and decode them to
-#: what the check returns. A check without one is run in Python on whatever msgspec decoded for the field.
+#: A check's msgspec type (``check.spec``): with ``check.after`` where there is one, it must accept only values
+#: the check accepts, and decode them to what the check returns. A check without one is run in Python on
+#: whatever msgspec decoded for the field.
 _NO_SPEC = Any
 
 
-def _spec(check: Check, spec: Any) -> Check:
+def _spec(check: Check, spec: Any, after: Callable[[Any], bool] | None = None) -> Check:
+    """Give ``check`` its msgspec type; ``after(value)``, if given, must also hold of what msgspec decoded
+    (a rule msgspec cannot say), else the payload goes to the checks."""
     check.spec = spec  # type: ignore[attr-defined]
+    check.after = after  # type: ignore[attr-defined]
     return check
 
 
@@ -158,13 +162,22 @@ def _floats_check(max_len: int, lo: float = -1e12, hi: float = 1e12, allow_inf: 
             return tuple(arr.tolist())
         # The common case, plain floats in range, without naming every item (NaN and inf fail the comparison
         # and take the named path below, which says what is wrong and where).
-        if all(type(v) is float and lo <= v <= hi for v in x):
+        if allow_inf:
+            if all(type(v) is float and (lo <= v <= hi or v == math.inf) for v in x):
+                return tuple(x)
+        elif all(type(v) is float and lo <= v <= hi for v in x):
             return tuple(x)
         return tuple(_float_value(f"{name}[{i}]", v, lo, hi, allow_inf) for i, v in enumerate(x))
 
-    # "finite in [lo, hi] or +inf" is not one msgspec bound: such a sequence is checked in Python
-    spec = _NO_SPEC if allow_inf else Annotated[tuple[_float_spec(lo, hi), ...], msgspec.Meta(max_length=max_len)]
-    return _spec(check, spec)
+    if not allow_inf:
+        return _spec(check, Annotated[tuple[_float_spec(lo, hi), ...], msgspec.Meta(max_length=max_len)])
+
+    # "finite in [lo, hi] or +inf" is not one msgspec bound: msgspec checks the type (floats, no bools), numpy the values
+    def in_range_or_inf(values: tuple[float, ...]) -> bool:
+        arr = np.array(values, dtype=np.float64)
+        return bool(((arr >= lo) & ((arr <= hi) | (arr == math.inf))).all())  # NaN fails both
+
+    return _spec(check, Annotated[tuple[float, ...], msgspec.Meta(max_length=max_len)], in_range_or_inf)
 
 
 def _strs_check(max_len: int, item_len: int) -> Check:
@@ -337,6 +350,7 @@ class _Wire:
         spec: list[tuple[Any, ...]] = [("v", Literal[cls.VERSION])]  # type: ignore[valid-type]
         self.names: tuple[str, ...] = ()
         self.in_python: list[tuple[str, Check]] = []
+        self.after: list[tuple[str, Callable[[Any], bool]]] = []
         for f in dataclasses.fields(cls):  # type: ignore[arg-type]
             check = f.metadata["check"]
             kind = getattr(check, "spec", _NO_SPEC)
@@ -344,6 +358,8 @@ class _Wire:
             self.names += (f.name,)
             if kind is _NO_SPEC:
                 self.in_python.append((f.name, check))
+            elif getattr(check, "after", None) is not None:
+                self.after.append((f.name, check.after))
         struct = msgspec.defstruct(f"{cls.__name__}Wire", spec, kw_only=True)
         self._decoder = msgspec.msgpack.Decoder(struct)
         self._astuple = msgspec.structs.astuple
@@ -361,6 +377,9 @@ class _Wire:
         fields.update(zip(self.names, values[1:]))
         for name, check in self.in_python:
             fields[name] = check(name, fields[name])
+        for name, holds in self.after:
+            if not holds(fields[name]):
+                raise MessageError(name)
         msg._check()
         return msg
 

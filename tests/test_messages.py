@@ -271,3 +271,13 @@ def test_a_valid_message_decodes_through_msgspec_without_the_checks(monkeypatch)
     payload = VALID["scores"].encode()
     monkeypatch.setattr(Scores, "decode_checked", classmethod(lambda cls, p: pytest.fail("took the checks' path")))
     assert Scores.decode(payload) == VALID["scores"]
+
+
+@pytest.mark.parametrize("bad", [float("nan"), -math.inf, 2e5, -0.5], ids=["nan", "-inf", "over", "negative"])
+def test_scan_ranges_take_plus_infinity_and_nothing_else_out_of_range_on_either_path(bad):
+    ok = payload(VALID["scan"], ranges_m=[1.0, math.inf, 1e5])
+    assert Scan.decode(ok).ranges_m == Scan.decode_checked(ok).ranges_m == (1.0, math.inf, 1e5)
+    raw = payload(VALID["scan"], ranges_m=[1.0, math.inf, bad])
+    for decode in (Scan.decode, Scan.decode_checked):
+        with pytest.raises(MessageError, match=r"Scan\.ranges_m\[2\]"):
+            decode(raw)
