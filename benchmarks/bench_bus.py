@@ -330,7 +330,7 @@ def _decode_rows(quick: bool) -> list[Row]:
         checked = median_time_s(lambda: [cls.decode_checked(payload) for _ in range(n // 20)], repeats=20) / (n // 20) * 1e6
         rows += [
             Row(f"decode {name}, msgspec path", fast, "us", f"{len(payload)} bytes; common/messages.py decode"),
-            Row(f"decode {name}, the checks alone", checked, "us", "decode_checked: what decode was before msgspec"),
+            Row(f"decode {name}, the checks alone", checked, "us", "decode_checked: the checks in Python alone"),
             Row(f"decode {name}, checks / msgspec", checked / fast, "x", "same run"),
         ]
     return rows
