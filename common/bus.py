@@ -548,6 +548,7 @@ class _ShmWriter:
         self._broken = False
         self.sent = 0
         self.fallbacks = 0
+        self._fallback_log = RateLimitedLog(log, interval_s=10.0)
 
     def wrap(self, payload: bytes | bytearray) -> Any:
         """``payload`` as a shared-memory buffer, or itself when that is not possible."""
@@ -564,6 +565,11 @@ class _ShmWriter:
             if self._provider is None:  # no shared memory on this host (no /dev/shm): the network it is
                 self._broken = True
                 log.warning("shared memory unavailable: frames go over the network", extra={"fields": {"reason": str(exc)}})
+            else:  # the pool is full: every buffer still held by readers slower than this publisher
+                self._fallback_log.warning(
+                    "shm-pool", "shared-memory pool full: this payload goes over the network",
+                    pool_bytes=self.pool_bytes, fallbacks=self.fallbacks + 1, reason=str(exc),
+                )  # fmt: skip
             self.fallbacks += 1
             return payload
         buf[0 : len(payload)] = payload  # the one copy in; the subscriber's to_bytes() is the one copy out
@@ -598,6 +604,12 @@ class ZenohBus(Bus):
         self.shm = _ShmWriter(shm_pool_bytes) if shm else None
         #: Large payloads that arrived in shared memory (read in place, not over a socket).
         self.shm_received = 0
+
+    def shm_counts(self) -> dict[str, int] | None:
+        """Payloads written into shared memory, fallen back to the network, received in it (None: shm off)."""
+        if self.shm is None:
+            return None
+        return {"written": self.shm.sent, "fallbacks": self.shm.fallbacks, "received": self.shm_received}
 
     async def _open(self) -> None:
         """Open the session; with ``open_retry``, wait (with backoff) for the router.

@@ -26,7 +26,7 @@ import logging
 import sys
 import time
 from importlib import metadata
-from typing import Sequence
+from typing import Any, Sequence
 
 from common.bus import BusUnavailable, Traffic, ZenohBus
 from common.cliparse import EXIT_USAGE, Command, Parser, positive_number, usage_error
@@ -141,6 +141,15 @@ def _stamp_of(payload: bytes) -> int | None:
     return stamp if isinstance(stamp, int) else None
 
 
+def _shm_text(shm: Any) -> str:
+    """A service's shared-memory counts for status: ``off``, or written into it, fallen back to the network, received."""
+    if shm is None:
+        return "off"
+    if not isinstance(shm, dict) or not all(isinstance(shm.get(k), int) for k in ("written", "fallbacks", "received")):
+        return "-"
+    return f"out {shm['written']}, fallback {shm['fallbacks']}, in {shm['received']}"
+
+
 async def status(args: argparse.Namespace) -> int:
     bus, where = _client_bus(args)
     stats: dict[str, list] = collections.defaultdict(lambda: [0, 0, None])  # count, bytes, last stamp
@@ -163,17 +172,18 @@ async def status(args: argparse.Namespace) -> int:
     now = time.time_ns()
     print(f"bus: {where}  namespace: {bus.keys.namespace or '-'}")
     print(f"\nservices ({len(tokens)} live):")
-    print(f"  {'service':<10} {'instance':<28} dropped")
+    print(f"  {'service':<10} {'instance':<28} {'shared memory':<32} dropped")
     for token in tokens:
         *_, service, instance = token.split("/")
-        dropped = next((c.get("dropped") for k, c in counters.items() if k.endswith(f"/{service}/{instance}")), None)
+        counts = next((c for k, c in counters.items() if k.endswith(f"/{service}/{instance}")), {})
+        dropped = counts.get("dropped")
         if isinstance(dropped, dict):
             total = sum(v for v in dropped.values() if isinstance(v, int))
             where = ", ".join(f"{k} {v}" for k, v in sorted(dropped.items())[:4])
             text = f"{total}" + (f" ({where})" if where else "")
         else:
             text = "-"
-        print(f"  {service:<10} {instance:<28} {text}")
+        print(f"  {service:<10} {instance:<28} {_shm_text(counts.get('shm', '-')):<32} {text}")
     print(f"\nkeys over {elapsed:.1f} s:")
     print(f"  {'key':<28} {'rate_hz':>8} {'age_ms':>9} {'kB/msg':>8}")
     for key in sorted(stats):

@@ -134,7 +134,7 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
         async with bus:
             bus.declare_token(keys.health(name, instance_id()))
             stats_key = keys.stats(name, instance_id())
-            bus.serve(stats_key, lambda: [(stats_key, msgpack.packb({"dropped": dict(bus.dropped)}))])
+            bus.serve(stats_key, lambda: [(stats_key, msgpack.packb({"dropped": dict(bus.dropped), "shm": bus.shm_counts()}))])
             slog.info("started", extra={"fields": {"mode": bus_options.mode, "bus": where, "ns": keys.namespace or "-"}})
             await main(settings, bus)
             slog.info("finished")

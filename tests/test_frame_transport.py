@@ -128,6 +128,32 @@ async def test_shared_memory_falls_back_to_the_network_for_a_peer_without_it():
         assert sub.shm_received == 0  # ... and carried to this peer over the network by zenoh
 
 
+async def test_a_full_shared_memory_pool_falls_back_to_the_network_says_so_and_counts_it(caplog):
+    """Readers holding every buffer of a small pool: the next frames go over the network, logged once, counted."""
+    img = image(2)
+    port = free_port()
+    sub_opts = BusOptions(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    pub_opts = loopback_options(0, mode="peer", connect_ports=(port,))
+    frame_bytes = W * H * 3
+    sub = ZenohBus(zenoh_config(sub_opts), describe="sub", shm=True)
+    pub = ZenohBus(zenoh_config(pub_opts), describe="pub", shm=True, shm_pool_bytes=2 * frame_bytes + 4096)
+    async with sub, pub:
+        await wait_for(lambda: bool(list(sub.session.info.peers_zid())), 10.0, "peers connected")
+        got = Received()
+        sub.subscribe_queued(KEY, got.decode, depth=64)
+        held = [pub.shm.wrap(bytes(Frame.from_image(img, seq=i, stamp_ns=1).encode())) for i in range(4)]
+        with caplog.at_level(logging.WARNING, logger="reflexnav.bus"):
+            await send_until(pub, lambda seq: Frame.from_image(img, seq=seq, stamp_ns=1).encode(), got)
+        assert np.array_equal(got.items[0][1].image(), img)  # over the network, intact
+        counts = pub.shm_counts()
+        assert counts["written"] >= 1 and counts["fallbacks"] >= 3, counts
+        pool_full = [r for r in caplog.records if "shared-memory pool full" in r.getMessage()]
+        assert len(pool_full) == 1, [r.getMessage() for r in caplog.records]  # rate-limited: one line, not one per frame
+        del held
+    off = ZenohBus(zenoh_config(BusOptions(mode="peer", connect=(), listen=())), shm=False)
+    assert off.shm_counts() is None
+
+
 def v1_frame(img: np.ndarray) -> bytes:
     """A frame as schema v1 put it on the wire: one msgpack map with the pixels inside."""
     return msgpack.packb({"v": 1, "seq": 1, "stamp_ns": 1, "width": W, "height": H, "encoding": "rgb8",

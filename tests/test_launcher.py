@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -102,6 +103,19 @@ async def test_say_is_confirmed_and_status_lists_services(system):
     for name in SERVICES + ["launcher"]:
         assert f"\n  {name}" in status.stdout
     assert "frames/equirect" in status.stdout and "cmd/velocity" in status.stdout
+    # Shared memory on one host, by default: the camera writes its frames into it, and the scorers, once their
+    # models are loaded and they subscribe, read them there (status's shared-memory column says so).
+    deadline = time.monotonic() + 60.0
+    while not ((shm := shm_counts(status.stdout))["clip"][2] > 0 and shm["detic"][2] > 0):
+        assert time.monotonic() < deadline, status.stdout
+        status = subprocess.run(reflexnav("status", "--connect", ep, "--duration-s", "0.5"), capture_output=True, text=True, timeout=30)
+    assert shm["camera"][0] > 0, status.stdout
+
+
+def shm_counts(status: str) -> dict[str, tuple[int, int, int]]:
+    """``reflexnav status``'s shared-memory column: service -> (written, fallen back to the network, received)."""
+    line = re.compile(r"\n  (?P<service>\w+) +\S+ +out (?P<out>\d+), fallback (?P<net>\d+), in (?P<got>\d+)")
+    return {m["service"]: (int(m["out"]), int(m["net"]), int(m["got"])) for m in line.finditer(status)}
 
 
 async def test_an_instruction_flows_from_the_camera_through_both_scorers_to_a_command(system):
