@@ -271,6 +271,8 @@ class TokenSet:
         self._members: set[str] = set()
         self.version = 0
         self._undeclare: Callable[[], None] | None = None
+        #: Members the last resync's answer lacked: gone if the next answer lacks them too.
+        self._missing: set[str] = set()
 
     @property
     def members(self) -> frozenset[str]:
@@ -285,19 +287,34 @@ class TokenSet:
                 self.version += 1
 
     def resync(self, alive: Iterable[str], version: int) -> bool:
-        """Replace the members with ``alive`` (a liveliness query's answer) if nothing changed since ``version``.
+        """Bring the members in line with ``alive`` (a liveliness query's answer) if nothing changed since ``version``.
 
         The subscription alone can miss a token declared at the moment it was
         declared (zenoh's routers answer the history and forward the new
-        declaration separately); a periodic query heals that. A change seen
-        by the subscription while the query was out wins: the answer is
-        dropped and the next round asks again.
+        declaration separately); a periodic query heals that. A token in the
+        answer joins at once; a member the answer lacks leaves only when the
+        next answer lacks it too, since a query that timed out on a loaded
+        router answers with less than is alive (one such answer must not
+        make a replica take a live one's robots); an empty answer, what a
+        timed-out query gives, says nothing and changes nothing (the
+        subscription still reports every loss it sees). A change seen by the
+        subscription while the query was out wins: the answer is dropped and
+        the next round asks again. Returns whether the members changed.
         """
         with self._lock:
-            new = set(alive)
-            if self.version != version or new == self._members:
+            if self.version != version:
+                self._missing = set()
                 return False
-            self._members = new
+            new = set(alive)
+            if not new:
+                return False
+            missing = self._members - new
+            gone = missing & self._missing
+            self._missing = missing - gone
+            members = (self._members | new) - gone
+            if members == self._members:
+                return False
+            self._members = members
             self.version += 1
             return True
 
@@ -449,7 +466,8 @@ class Bus(ABC):
             await asyncio.sleep(period_s)
             version = tokens.version
             try:
-                alive = await self.alive(tokens.pattern, timeout_s=min(1.0, period_s))
+                # the answer normally comes in milliseconds; the timeout only bounds a router that is slow to reply
+                alive = await self.alive(tokens.pattern, timeout_s=max(1.0, 2 * period_s))
             except Exception:  # no router right now: the next round asks again
                 continue
             if tokens.resync(alive, version):

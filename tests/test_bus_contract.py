@@ -150,9 +150,28 @@ def test_a_resync_never_overrides_a_change_seen_while_the_query_was_out():
     tokens._change("health/clip/b", True)  # seen by the subscription after the query left
     assert not tokens.resync(["health/clip/a"], v)
     assert tokens.members == {"health/clip/a", "health/clip/b"}
+    # b is missing from one answer: not yet gone (a query that timed out answers with less than is alive) ...
+    assert not tokens.resync(["health/clip/a"], tokens.version)
+    assert tokens.members == {"health/clip/a", "health/clip/b"}
+    # ... missing from the next one too: gone
     assert tokens.resync(["health/clip/a"], tokens.version)
     assert tokens.members == {"health/clip/a"}
     assert not tokens.resync(["health/clip/a"], tokens.version), "no change, no new version"
+    # a token in an answer joins at once
+    assert tokens.resync(["health/clip/a", "health/clip/c"], tokens.version)
+    assert tokens.members == {"health/clip/a", "health/clip/c"}
+
+
+def test_an_empty_answer_between_full_ones_never_drops_a_live_token():
+    """A liveliness query that timed out answers with nothing: that removes no one, nor counts toward removing."""
+    from common.bus import TokenSet
+
+    tokens = TokenSet("health/clip/*")
+    for key in ("health/clip/a", "health/clip/b"):
+        tokens._change(key, True)
+    for answer in ([], ["health/clip/a", "health/clip/b"], [], ["health/clip/b"], [], ["health/clip/a", "health/clip/b"]):
+        tokens.resync(answer, tokens.version)
+        assert tokens.members == {"health/clip/a", "health/clip/b"}, answer
 
 
 async def wait_for_async(query, expected, timeout):

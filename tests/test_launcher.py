@@ -181,4 +181,5 @@ async def test_garbage_on_every_key_never_kills_a_service(system):
     status = subprocess.run(reflexnav("status", "--connect", endpoint(port), "--duration-s", "0.5"),
                             capture_output=True, text=True, timeout=30)  # fmt: skip
     fusion = next(line for line in status.stdout.splitlines() if line.strip().startswith("fusion "))
-    assert int(fusion.split()[2]) > 0 and "cmd/estop" in fusion, status.stdout
+    dropped = re.search(r"(?:off|in \d+) +(\d+)", fusion)  # after the shared-memory column
+    assert dropped and int(dropped[1]) > 0 and "cmd/estop" in fusion, status.stdout

@@ -95,7 +95,8 @@ async def test_two_replicas_split_three_robots_without_double_work_and_hand_over
                 settled = [(ns, seq, n) for (ns, seq), n in tally.count.items()
                            if any(w > t_settled and r == ns and s == seq for w, r, s in tally.arrivals)]  # fmt: skip
             twice = [(ns, seq, n) for ns, seq, n in settled if n > 1]
-            assert not twice, f"scored more than once: {twice[:5]}"
+            shares = "\n".join(line for out in outs for line in out.lines if "replicas changed" in line or "assigned" in line)
+            assert not twice, f"scored more than once: {twice[:5]}\n{shares}"
             assert {ns for ns, _, _ in settled} == set(ROBOTS)
 
             # The split is rendezvous hashing over the two tokens: compute whose robots the first replica had.
