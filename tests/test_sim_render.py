@@ -211,6 +211,20 @@ def test_band_shape_type_and_determinism():
         BandRenderer(scene, 400, 300)  # taller than the half panorama
 
 
+def test_a_band_rendered_into_a_frame_buffer_is_the_same_band_and_no_new_array():
+    """The simulator renders rgb8 straight into the payload that travels (FrameBuffer), with the same pixels."""
+    from common.messages import Frame, FrameBuffer
+
+    scene = scene_with([box("chair", 2.0, 1.0, (0.4, 0.4, 0.9), RED)])
+    renderer = BandRenderer(scene, W, H)
+    expected, truth = renderer.render((0.3, -0.2, 0.4))
+    buffer = FrameBuffer(W, H, "rgb8")
+    got, truth_in_place = renderer.render((0.3, -0.2, 0.4), out=buffer.pixels)
+    assert got is buffer.pixels and truth_in_place == truth
+    frame = Frame.decode(buffer.seal(seq=1, stamp_ns=2, source="sim:test"))
+    assert np.array_equal(frame.image(), expected)
+
+
 def test_circular_runs_and_covering_arc():
     m = np.zeros(10, bool)
     m[[0, 1, 8, 9, 4]] = True

@@ -212,13 +212,17 @@ class BandRenderer:
         grain = np.random.default_rng(20240917).integers(-GRAIN_LEVELS, GRAIN_LEVELS + 1, size=(H, W))
         self.grain = grain.astype(np.int16)
 
-    def render(self, pose: Sequence[float], *, pixels: bool = True) -> tuple[np.ndarray | None, BandTruth]:
+    def render(
+        self, pose: Sequence[float], *, pixels: bool = True, out: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, BandTruth]:
         """The band at ``pose`` = (x m, y m, yaw rad) and its truth.
 
         With ``pixels=False`` only the truth is made (the band is None): the
         colour lookup is about half the time of a render, and a consumer of
         the truth alone (the stand-ins in the fast evaluation) never looks at
-        the pixels.
+        the pixels. ``out``, an HxWx3 uint8 C-contiguous array (a
+        :class:`~common.messages.FrameBuffer`'s pixels), receives the RGB band
+        in place of a new array.
         """
         x, y, yaw = (float(v) for v in pose)
         scene, W, H, h = self.scene, self.width, self.height, self.camera_height_m
@@ -258,7 +262,9 @@ class BandRenderer:
             t_near = r_top = r_bot = np.zeros((W, 0))
             hit = np.zeros((W, 0), bool)
 
-        rgb = np.take(self.lut, img + self.grain, axis=0) if pixels else None  # (H, W, 3) uint8
+        rgb = None
+        if pixels:  # (H, W, 3) uint8; mode="clip" lets np.take write into ``out`` unbuffered (indices are in range)
+            rgb = np.take(self.lut, img + self.grain, axis=0, out=out, mode="clip" if out is not None else "raise")
         t_first = np.minimum(t_wall, np.where(hit, t_near, np.inf).min(axis=1)) if n_solids else t_wall
         looks_at = origin[None, :] + np.minimum(t_first, 1e3)[:, None] * dirs
         truth = self._truth((x, y, yaw), img, hit, t_near, r_top, r_bot, looks_at, t_first)

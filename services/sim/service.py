@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from common.bus import Bus, Traffic
 from common.clock import ticks
 from common.keys import SIM_TRUTH
-from common.messages import ENCODINGS, Frame
+from common.messages import ENCODINGS, Frame, FrameBuffer
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
 from services.base.safety import ZERO, Twist
@@ -134,6 +134,7 @@ class Simulator:
             odom_topic=settings.odom_topic,
         )
         self.renderer = render.renderer(world.scene, world.band_width, world.band_height)
+        self._frame_buffer = FrameBuffer(world.band_width, world.band_height, "rgb8")
         decode = self.codec.decode_twist  # runs on zenoh's threads
         self.commands = [bus.subscribe_latest(k, decode) for k in self.keys.cmd_vel]
         self.frames = bus.publisher(bus.keys.frames_equirect, Traffic.DATA)
@@ -184,7 +185,11 @@ class Simulator:
             speeds = (state.v_mps, state.w_radps)
             time_s, path_m = world.time_s, world.path_m
             collision = world.collision.describe() if world.collision is not None else None
-            rgb, truth = await asyncio.to_thread(self.renderer.render, pose)
+            # rgb8 (the default) is rendered straight into the payload that travels; jpeg and bgr8 are built from it
+            buffer = self._frame_buffer if s.encoding == "rgb8" else None
+            rgb, truth = await asyncio.to_thread(
+                self.renderer.render, pose, out=buffer.pixels if buffer is not None else None
+            )
             seq = self.frame_seq
             self.frame_seq += 1
             msg = to_message(
@@ -196,12 +201,16 @@ class Simulator:
                 path_m=path_m,
                 collision=collision,
             )
-            frame = await asyncio.to_thread(
-                Frame.from_image, rgb, seq=seq, stamp_ns=stamp, encoding=s.encoding, jpeg_quality=s.jpeg_quality,
-                source=f"sim:{world.scene.name}",
-            )  # fmt: skip
+            source = f"sim:{world.scene.name}"
+            if buffer is not None:
+                frame: Frame | bytearray = buffer.seal(seq=seq, stamp_ns=stamp, source=source)
+            else:
+                frame = await asyncio.to_thread(
+                    Frame.from_image, rgb, seq=seq, stamp_ns=stamp, encoding=s.encoding, jpeg_quality=s.jpeg_quality,
+                    source=source,
+                )  # fmt: skip
             self.truth.put(msg)  # before the frame: a stand-in scoring the frame finds its truth waiting
-            self.frames.put(frame)
+            self.frames.put(frame)  # a put copies the payload (or writes it into shared memory): the buffer is free again
 
     async def laser(self) -> None:
         from services.sim.rosio import encode_scan
