@@ -59,3 +59,35 @@ async def test_view_headless_saves_a_recording_rerun_loads(tmp_path):
     for entity in ("/band", "/band/sectors", "/band/detections", "/sectors/a_clip", "/sectors/e", "/robot/heading",
                    "/plots/linear_mps", "/log/instruction", "/world/room", "/world/trajectory"):  # fmt: skip
         assert f" {entity} " in printed, entity
+
+
+def test_a_long_trajectory_is_logged_in_stretches_each_point_a_bounded_number_of_times():
+    """An hour at 10 Hz must not re-log the whole path at every pose: the size would grow with its square."""
+    rr = pytest.importorskip("rerun")
+    from services.view import viewer
+
+    rec = rr.RecordingStream("reflexnav-test")
+    view = viewer.ViewLogger(rec)
+    logged: list[tuple[str, int]] = []
+    real_log = view.log
+
+    def counting(path, entity, *, static=False):
+        if path.startswith("world/trajectory"):
+            logged.append((path, sum(len(strip) for strip in entity.strips.as_arrow_array().to_pylist())))
+        real_log(path, entity, static=static)
+
+    view.log = counting
+    n = 2000
+    for i in range(n):  # 0.03 m a step along a spiral; then as long standing still
+        r = 0.5 + 0.0005 * i
+        pose = (r * math.cos(i * 0.06), r * math.sin(i * 0.06))
+        view.truth(SimTruth(i, i * 100_000_000, 0.1 * i, *pose, 0.0, 0.3, 0.0, 0.03 * i, False, 2000, 500))
+    moving = len(logged)
+    for i in range(n, n + 500):
+        view.truth(SimTruth(i, i * 100_000_000, 0.1 * i, *pose, 0.0, 0.0, 0.0, 0.03 * n, False, 2000, 500))
+    assert len(logged) == moving, "standing still logs no trajectory"
+    live = [points for path, points in logged if path == "world/trajectory"]
+    stretches = sorted({path for path, _ in logged if path != "world/trajectory"})
+    assert max(live) <= viewer.TRAJECTORY_STRETCH and len(live) == n
+    assert stretches == [f"world/trajectory/{k}" for k in range(len(stretches))] and len(stretches) >= n // viewer.TRAJECTORY_STRETCH
+    assert sum(points for _, points in logged) < viewer.TRAJECTORY_STRETCH * n  # before: n (n + 1) / 2 = 2 001 000

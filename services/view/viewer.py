@@ -45,6 +45,11 @@ BAND_WIDTH_PX = 1000
 #: (a 30 s demo: some 10 MB of .rrd instead of 130 MB), for about 1 ms of encoding.
 JPEG_QUALITY = 85
 _SECTOR_COLOR = (255, 255, 0)
+_TRAJECTORY_COLOR = (255, 80, 80)
+#: The trajectory gets a point where the robot is this far (m) from the last one.
+TRAJECTORY_STEP_M = 0.02
+#: Points in the stretch of the trajectory that is re-logged as it grows.
+TRAJECTORY_STRETCH = 200
 
 
 def world_xy(x: float, y: float) -> list[float]:
@@ -101,7 +106,10 @@ class ViewLogger:
         self._clip: Scores | None = None
         self._detic: Scores | None = None
         self._reason: str | None = None
+        #: The trajectory's newest stretch, re-logged whole as it grows; full stretches are logged once, each
+        #: under its own child entity, so a long session logs each point a bounded number of times.
         self._trajectory: list[tuple[float, float]] = []
+        self._stretches = 0
         if scene is not None:
             self.scene(scene)
 
@@ -205,13 +213,23 @@ class ViewLogger:
                 static=True,
             )
 
+    def _extend_trajectory(self, here: tuple[float, float]) -> None:
+        """Add a point where the robot has moved on; standing still logs nothing."""
+        if self._trajectory and math.dist(here, self._trajectory[-1]) < TRAJECTORY_STEP_M:
+            return
+        self._trajectory.append(here)
+        if len(self._trajectory) >= TRAJECTORY_STRETCH:
+            self.log(f"world/trajectory/{self._stretches}", self.rr.LineStrips2D([self._trajectory], colors=_TRAJECTORY_COLOR))
+            self._stretches += 1
+            self._trajectory = [here]
+        self.log("world/trajectory", self.rr.LineStrips2D([self._trajectory], colors=_TRAJECTORY_COLOR))
+
     def truth(self, truth: SimTruth) -> None:
         self._at(truth.frame_stamp_ns)
         here = world_xy(truth.x_m, truth.y_m)
-        self._trajectory.append(tuple(here))
         self.log("world/robot", self.rr.Points2D([here], radii=[0.3], colors=(255, 80, 80)))
         heading = world_xy(math.cos(truth.yaw_rad) * 0.5, math.sin(truth.yaw_rad) * 0.5)
         self.log("world/robot/heading", self.rr.Arrows2D(origins=[here], vectors=[heading]))
-        self.log("world/trajectory", self.rr.LineStrips2D([self._trajectory], colors=(255, 80, 80)))
+        self._extend_trajectory((here[0], here[1]))
         if truth.collided:
             self.log("log/collision", self.rr.TextLog(f"collision: {truth.collision}"))
