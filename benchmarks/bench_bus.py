@@ -212,6 +212,19 @@ async def rtt_bus(bus: ZenohBus, endpoint: str, n: int) -> list[float]:
         helper.close()
 
 
+def _wait_answering(query, timeout: float = 20.0) -> None:
+    """Until the sink serves its counter: it subscribes before it declares the queryable, so matching is not enough."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            query()
+            return
+        except RuntimeError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
 def _throughput(put, query, n: int) -> float:
     for _ in range(n):
         put()
@@ -237,7 +250,7 @@ def throughput_raw(session, endpoint: str, n: int, repeats: int, shm: bool) -> l
 
     try:
         _wait_matching(pub)
-        query()
+        _wait_answering(query)
         return [_throughput(lambda: pub.put(payload), query, n) for _ in range(repeats)]
     finally:
         pub.undeclare()
@@ -260,14 +273,7 @@ async def throughput_bus(bus: ZenohBus, endpoint: str, n: int, repeats: int, shm
         raise RuntimeError("sink did not answer")
 
     try:
-        deadline = time.monotonic() + 20
-        while True:  # wait until the sink serves its counter
-            try:
-                await asyncio.to_thread(query)
-                break
-            except RuntimeError:
-                if time.monotonic() > deadline:
-                    raise
+        await asyncio.to_thread(_wait_answering, query)
         await asyncio.sleep(0.3)
         return [await asyncio.to_thread(_throughput, put, query, n) for _ in range(repeats)]
     finally:
