@@ -11,8 +11,10 @@ type (``Annotated[float, Meta(ge=, le=)]`` and so on). From those a message
 class gets a msgspec decoder that parses and validates a payload in one pass
 in C, several times faster than the checks in Python; a payload it refuses
 for any reason goes through the checks in Python, which decide and name the
-problem. So a decode accepts exactly what the checks accept, with their
-error messages, and construction in code is validated by the same checks.
+problem. So a decode accepts what the checks accept, with their error
+messages (one difference: an unknown field is skipped unread, where the
+checks' msgpack parse also bounds the lengths inside it), and construction
+in code is validated by the same checks.
 
 Units live in field names (REP-103, SI): ``_m``, ``_mps``, ``_radps``,
 ``_rad``, ``_ns``, ``_ms``.
@@ -212,7 +214,7 @@ def _boxes_check(name: str, x: Any) -> tuple[tuple[float, float, float, float], 
     return tuple(out)
 
 
-_spec(_boxes_check, _NO_SPEC)  # corner order is a rule across items: checked in Python
+# _boxes_check has no spec: corner order is a rule across items, checked in Python.
 
 
 def _field(check: Check, default: Any = dataclasses.MISSING) -> Any:
@@ -401,7 +403,7 @@ def _buffer_check(max_len: int) -> Check:
             raise _fail(name, f"{len(x)} bytes, at most {max_len}")
         return x
 
-    return _spec(check, _NO_SPEC)
+    return check
 
 
 #: The first bytes of a frame payload (schema v2): "RX" + "F2".
@@ -589,7 +591,7 @@ def peek_header(payload: bytes | bytearray | memoryview) -> dict[str, Any] | Non
             _magic, header_len, _offset = FRAME_PREFIX.unpack_from(view)
             obj = msgpack.unpackb(view[FRAME_PREFIX.size : FRAME_PREFIX.size + min(header_len, FRAME_HEADER_SPACE)])
         else:
-            obj = msgpack.unpackb(view, raw=False, max_map_len=64, max_array_len=100_000, max_bin_len=16 << 20)
+            obj = msgpack.unpackb(view, raw=False, max_map_len=_MAX_MAP_LEN, max_array_len=100_000, max_bin_len=16 << 20)
     except Exception:
         return None
     return obj if isinstance(obj, dict) else None
@@ -787,7 +789,7 @@ def _runs_check(name: str, x: Any) -> tuple[tuple[int, int, int], ...]:
     return tuple(out)
 
 
-_spec(_runs_check, _NO_SPEC)
+# _runs_check has no spec either: its bounds relate the items of a run.
 
 
 def _ints_check(max_len: int, lo: int, hi: int) -> Check:

@@ -149,6 +149,18 @@ def test_pad_of_a_wide_crop_puts_the_bars_above_and_below():
     assert (out[top : top + 21] == 200).all()
 
 
+@pytest.mark.parametrize("mode", ["squash", "pad"])
+def test_fit_bands_on_a_thread_pool_gives_the_same_crops(mode):
+    """The model fits its crops on a pool of threads when torch has several: the result must not depend on it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(3)
+    bands = [rng.integers(0, 256, (50, 400, 3), dtype=np.uint8) for _ in range(2)]  # the seam sectors wrap
+    alone = fit_bands(bands, 4, 0.25, (32, 32), mode, FILL)
+    with ThreadPoolExecutor(2) as pool:
+        assert np.array_equal(fit_bands(bands, 4, 0.25, (32, 32), mode, FILL, pool=pool), alone)
+
+
 def test_fit_bands_is_band_major_and_checks_its_input():
     bands = [np.full((50, 400, 3), v, np.uint8) for v in (10, 90, 170)]
     out = fit_bands(bands, 4, 0.25, (32, 32), "squash", FILL)

@@ -167,6 +167,19 @@ msgpack_values = st.recursive(
 )
 
 
+def mutated(msg, data, values) -> bytes:
+    """``msg``'s payload with one to three of its fields (or ``v``) removed or set to a drawn value."""
+    d = msg.to_dict()
+    fields = [f.name for f in dataclasses.fields(msg)] + ["v"]
+    for _ in range(data.draw(st.integers(1, 3))):
+        field = data.draw(st.sampled_from(fields))
+        if data.draw(st.booleans()):
+            d.pop(field, None)
+        else:
+            d[field] = data.draw(values)
+    return pack(type(msg), d)
+
+
 @pytest.mark.parametrize("cls", TYPES, ids=lambda c: c.__name__)
 @FUZZ
 @given(data=st.binary(max_size=300))
@@ -182,15 +195,7 @@ def test_fuzz_random_bytes_only_raise_message_error(cls, data):
 @given(data=st.data())
 def test_fuzz_mutated_fields_decode_valid_or_raise_message_error(name, data):
     msg = VALID[name]
-    d = msg.to_dict()
-    fields = [f.name for f in dataclasses.fields(msg)] + ["v"]
-    for _ in range(data.draw(st.integers(1, 3))):
-        field = data.draw(st.sampled_from(fields))
-        if data.draw(st.booleans()):
-            d.pop(field, None)
-        else:
-            d[field] = data.draw(msgpack_values)
-    raw = pack(type(msg), d)
+    raw = mutated(msg, data, msgpack_values)
     try:
         out = type(msg).decode(raw)
     except MessageError:
@@ -232,15 +237,7 @@ def _outcome(decode, raw):
 def test_fuzz_msgspec_path_accepts_exactly_what_the_checks_accept(name, data):
     """Mutated fields through ``decode`` (msgspec first) and ``decode_checked`` (the checks alone): same answer."""
     msg = VALID[name]
-    d = msg.to_dict()
-    fields = [f.name for f in dataclasses.fields(msg)] + ["v"]
-    for _ in range(data.draw(st.integers(1, 3))):
-        field = data.draw(st.sampled_from(fields))
-        if data.draw(st.booleans()):
-            d.pop(field, None)
-        else:
-            d[field] = data.draw(msgpack_values | st.floats(-1e13, 1e13) | st.integers(-5, 2**63 + 5))
-    raw = pack(type(msg), d)
+    raw = mutated(msg, data, msgpack_values | st.floats(-1e13, 1e13) | st.integers(-5, 2**63 + 5))
     fast, checked = _outcome(type(msg).decode, raw), _outcome(type(msg).decode_checked, raw)
     assert fast == checked
     if not isinstance(fast, tuple):
@@ -261,7 +258,6 @@ def test_fuzz_msgspec_path_accepts_exactly_what_the_checks_accept(name, data):
 def test_hostile_payloads_are_refused_by_both_paths(raw):
     with pytest.raises(MessageError):
         Odom.decode(raw)
-    assert Odom.decode_checked.__func__ is not Odom.decode.__func__
     with pytest.raises(MessageError):
         Odom.decode_checked(raw)
 

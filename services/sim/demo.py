@@ -189,11 +189,12 @@ def steps_for(scene: Scene, instruction: str | None) -> list[Step]:
     return [Step(instruction, (math.nan, math.nan), math.nan, -1)]
 
 
-def summary_line(result: StepResult, prefix: str = "demo") -> str:
+def summary_line(result: StepResult, prefix: str = "demo", rule: EndRule = EndRule()) -> str:
+    """The line that ends an instruction; ``rule`` is the one the step was watched by."""
     x, y = result.trajectory[-1][1], result.trajectory[-1][2]
     if result.end != "timeout":
         where = f"stopped at ({x:.2f}, {y:.2f}) m"
-    elif _turning_in_place(result.trajectory):
+    elif _turning_in_place(result.trajectory, rule):
         where = f"at ({x:.2f}, {y:.2f}) m, turning in place, when time ran out"
     else:
         where = f"at ({x:.2f}, {y:.2f}) m when time ran out"
@@ -206,7 +207,7 @@ def summary_line(result: StepResult, prefix: str = "demo") -> str:
     return f"{prefix}: {result.instruction!r}: {where}, {target}, after {result.time_s:.1f} s, {collided}"
 
 
-def _turning_in_place(trajectory: Sequence[tuple[float, float, float, float]], rule: EndRule = EndRule()) -> bool:
+def _turning_in_place(trajectory: Sequence[tuple[float, float, float, float]], rule: EndRule) -> bool:
     """Blocked short of its goal, the robot may keep turning toward its best direction (rotation stays allowed):
     it has not travelled over the last ``still_s`` but its heading has moved, so it never counts as at rest."""
     t_end, x, y, _ = trajectory[-1]
@@ -324,11 +325,10 @@ def _display() -> bool:
     return sys.platform == "darwin" or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-async def drive(setup: Setup, steps: list[Step], *, listen: str, out: Path, timeout_s: float, startup_s: float,
+async def drive(setup: Setup, steps: list[Step], *, listen: str, out: Path, rule: EndRule, startup_s: float,
                 mode: str, view: DemoView | None = None) -> list[StepResult]:  # fmt: skip
     from services.sim.realtime import RealtimeSystem
 
-    rule = EndRule(max_time_s=timeout_s)
     async with RealtimeSystem(setup, listen=listen, log_dir=out / "logs", rule=rule, startup_timeout_s=startup_s) as rt:
         try:
             if view is not None:
@@ -435,10 +435,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
         view = DemoView(a.scene, endpoint, out / "demo.rrd", out / "logs" / "view.log")
     from services.sim.realtime import ServiceFailed
 
+    rule = EndRule(max_time_s=a.timeout_s)
     t0 = time.monotonic()
     try:
         results = asyncio.run(
-            drive(setup, steps, listen=a.listen, out=out, timeout_s=a.timeout_s, startup_s=STARTUP_S[perception],
+            drive(setup, steps, listen=a.listen, out=out, rule=rule, startup_s=STARTUP_S[perception],
                   mode=a.mode, view=view)  # fmt: skip
         )
     except RouterUnavailable as exc:
@@ -455,7 +456,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
     )
     print(f"demo: wrote {png} ({time.monotonic() - t0:.0f} s in all)", flush=True)
     for result in results:  # the last line is the summary of the last instruction
-        print(summary_line(result), flush=True)
+        print(summary_line(result, rule=rule), flush=True)
     return 0
 
 

@@ -134,7 +134,10 @@ class Simulator:
             odom_topic=settings.odom_topic,
         )
         self.renderer = render.renderer(world.scene, world.band_width, world.band_height)
-        self._frame_buffer = FrameBuffer(world.band_width, world.band_height, "rgb8")
+        #: rgb8 (the default) is rendered straight into the payload that travels; jpeg and bgr8 are built from a render
+        self._frame_buffer = (
+            FrameBuffer(world.band_width, world.band_height, "rgb8") if settings.encoding == "rgb8" else None
+        )
         decode = self.codec.decode_twist  # runs on zenoh's threads
         self.commands = [bus.subscribe_latest(k, decode) for k in self.keys.cmd_vel]
         self.frames = bus.publisher(bus.keys.frames_equirect, Traffic.DATA)
@@ -185,8 +188,7 @@ class Simulator:
             speeds = (state.v_mps, state.w_radps)
             time_s, path_m = world.time_s, world.path_m
             collision = world.collision.describe() if world.collision is not None else None
-            # rgb8 (the default) is rendered straight into the payload that travels; jpeg and bgr8 are built from it
-            buffer = self._frame_buffer if s.encoding == "rgb8" else None
+            buffer = self._frame_buffer
             rgb, truth = await asyncio.to_thread(
                 self.renderer.render, pose, out=buffer.pixels if buffer is not None else None
             )
