@@ -18,7 +18,7 @@ from common.sectors import column_yaw
 from services.camera import calibrate
 from services.camera.align import ControlPoints, fit_warps
 from services.camera.calibration import Calibration, CalibrationError, Lens
-from services.camera.stitch import BandGeometry, EquirectResampler, FisheyeStitcher, FrameSizeError, render_dual_fisheye
+from services.camera.stitch import TILE, BandGeometry, EquirectResampler, FisheyeStitcher, FrameSizeError, render_dual_fisheye
 
 FRAME = (1472, 736)  # the Insta360 Air's smallest mode
 BAND = BandGeometry(1000, 250)  # rows 125..374 of a 1000x500 panorama: latitude ±45°
@@ -309,6 +309,23 @@ def test_wrong_frames_are_refused_and_the_renderer_round_trips(truth):
     pano = np.clip(np.rint(textured_scene(*band_angles(BandGeometry(1000, 500, 0)))), 0, 255).astype(np.uint8)
     frame = render_dual_fisheye(pano, Calibration(), FRAME)
     assert psnr(st(frame), truth) > 35.0
+
+
+def test_the_band_is_remapped_in_tiles_that_cover_it_exactly():
+    # a band whose sides are no multiple of the tile: partial tiles at the right and the bottom
+    band = BandGeometry(1030, 270)
+    assert band.width % TILE and band.height % TILE
+    v = (1.0, 0.0, -0.25, 0.0, -0.12)
+    cal = Calibration(lenses=(Lens("front", vignetting=v), Lens("rear", yaw_rad=math.pi, vignetting=v)))
+    frame = render(textured_scene, [true_lens(0), true_lens(1)], vignetting=v)
+    stitcher = FisheyeStitcher(cal, FRAME, band)
+    out = np.full(band.shape, 255, np.uint8)  # a pixel no tile wrote would stay white
+    assert stitcher(frame, out) is out
+    diff = np.abs(stitcher.reference(frame).astype(int) - out)
+    assert diff.max() <= 3 and diff.mean() < 0.5, (diff.max(), diff.mean())
+    assert np.array_equal(stitcher(frame), out)  # without ``out``: a new band, the same pixels
+    with pytest.raises(ValueError, match="the band is"):
+        stitcher(frame, np.empty((band.height, band.width + 1, 3), np.uint8))
 
 
 def test_calibration_file_round_trip_scaling_and_errors(tmp_path):

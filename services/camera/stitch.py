@@ -5,7 +5,11 @@ on the calibration and the sizes is computed once, at construction, so each
 frame costs:
 
 * one fixed-point remap over the whole band, each pixel from the lens that
-  weighs most there (``cv2.convertMaps`` maps, the fast path);
+  weighs most there (``cv2.convertMaps`` maps, the fast path), done tile by
+  tile (:data:`TILE` pixels square, each tile's maps contiguous): the
+  fisheye is 13.5 MB at 3008x1504, and a tile's reads stay within a small
+  patch of it: 5–15 % faster a stitch than one call over the band (measured,
+  docs/camera.md), the same pixels;
 * one remap of the other lens over the overlap strips only, and the linear
   blend there (``cv2.blendLinear`` with the ramp weights);
 * with vignetting in the calibration, one multiply by the precomputed gain.
@@ -40,6 +44,8 @@ from services.camera.calibration import Calibration, Lens, apply_warp, direction
 OUTSIDE = -100.0
 #: Below this weight a lens's contribution is under half a grey level: not blended.
 MIN_WEIGHT = 0.5 / 255
+#: Side (pixels) of the band's remap tiles.
+TILE = 250
 
 
 class FrameSizeError(ValueError):
@@ -199,6 +205,15 @@ def _fixed(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cv2.convertMaps(x.astype(np.float32), y.astype(np.float32), cv2.CV_16SC2)
 
 
+def _band_out(out: np.ndarray | None, band: BandGeometry) -> np.ndarray:
+    """``out`` when it can hold the band (written through views, so it must be exactly that), else a new one."""
+    if out is None:
+        return np.empty(band.shape, np.uint8)
+    if out.shape != band.shape or out.dtype != np.uint8:
+        raise ValueError(f"out {out.shape} {out.dtype}: the band is {band.shape} uint8")
+    return out
+
+
 class FisheyeStitcher:
     """Dual-fisheye frames of one size to the band; see the module docstring."""
 
@@ -228,7 +243,13 @@ class FisheyeStitcher:
         other = lambda a, b: np.where(primary, a, b)  # noqa: E731 - the other lens's value
         px = np.where(seen, pick(*lay.x), OUTSIDE)
         py = np.where(seen, pick(*lay.y), OUTSIDE)
-        self._map1, self._map2 = _fixed(px, py)
+        map1, map2 = _fixed(px, py)
+        h, w = px.shape
+        self._tiles = [
+            (slice(r, r + TILE), slice(c, c + TILE), np.ascontiguousarray(map1[r : r + TILE, c : c + TILE]),
+             np.ascontiguousarray(map2[r : r + TILE, c : c + TILE]))
+            for r in range(0, h, TILE) for c in range(0, w, TILE)
+        ]  # fmt: skip
         w_p, w_s = pick(w0, w1), other(w0, w1)
         g_p, g_s = pick(*lay.gain), other(*lay.gain)
         e_p, e_s = (w_p * g_p).astype(np.float32), (w_s * g_s).astype(np.float32)
@@ -262,7 +283,9 @@ class FisheyeStitcher:
     def __call__(self, frame: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The band (H, W, 3) uint8 of one dual-fisheye frame; ``out`` is reused if given."""
         self.check(frame)
-        band = cv2.remap(frame, self._map1, self._map2, cv2.INTER_LINEAR, dst=out, borderMode=cv2.BORDER_CONSTANT)
+        band = _band_out(out, self.band)
+        for rows, cols, m1, m2 in self._tiles:
+            cv2.remap(frame, m1, m2, cv2.INTER_LINEAR, dst=band[rows, cols], borderMode=cv2.BORDER_CONSTANT)
         for s in self._strips:
             secondary = cv2.remap(frame, s.map1, s.map2, cv2.INTER_LINEAR, dst=s.scratch, borderMode=cv2.BORDER_CONSTANT)
             view = band[s.rows, s.cols]
