@@ -26,7 +26,7 @@ import dataclasses
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Callable, ClassVar, Iterator, Literal, Self, Sequence
+from typing import Annotated, Any, Callable, ClassVar, Iterator, Literal, NamedTuple, Self, Sequence
 
 import msgpack
 import msgspec
@@ -226,17 +226,26 @@ STAMP = _int_check(0, MAX_STAMP_NS)
 SEQ = _int_check(0, MAX_SEQ)
 
 
-_FIELDS: dict[type, tuple[tuple[str, Check, bool], ...]] = {}
+class _Field(NamedTuple):
+    name: str
+    check: Check
+    #: False when the field has a default (``default``) or a default factory.
+    required: bool
+    default: Any
 
 
-def _fields_of(cls: type) -> tuple[tuple[str, Check, bool], ...]:
-    """(name, check, required) of a message class's fields, worked out once per class."""
+_FIELDS: dict[type, tuple[_Field, ...]] = {}
+
+
+def _fields_of(cls: type) -> tuple[_Field, ...]:
+    """A message class's fields with their checks and defaults, worked out once per class."""
     got = _FIELDS.get(cls)
     if got is None:
         got = _FIELDS[cls] = tuple(
-            (f.name, f.metadata["check"], f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+            _Field(f.name, f.metadata["check"], f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING,
+                   f.default)
             for f in dataclasses.fields(cls)
-        )
+        )  # fmt: skip
     return got
 
 
@@ -247,7 +256,7 @@ class Message:
     VERSION: ClassVar[int] = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
-        for name, check, _ in _fields_of(type(self)):
+        for name, check, _, _ in _fields_of(type(self)):
             object.__setattr__(self, name, check(name, getattr(self, name)))
         self._check()
 
@@ -256,8 +265,8 @@ class Message:
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"v": self.VERSION}
-        for name, _, _ in _fields_of(type(self)):
-            out[name] = getattr(self, name)
+        for f in _fields_of(type(self)):
+            out[f.name] = getattr(self, f.name)
         return out
 
     def encode(self) -> bytes:
@@ -309,11 +318,11 @@ class Message:
         """The message from a decoded map's fields (``given`` ones come from elsewhere); raises only MessageError."""
         name = cls.__name__
         kwargs = {}
-        for field_name, _, required in _fields_of(cls):
-            if field_name in obj:
-                kwargs[field_name] = obj[field_name]
-            elif required and field_name not in given:
-                raise MessageError(f"{name}: missing field {field_name!r}")
+        for f in _fields_of(cls):
+            if f.name in obj:
+                kwargs[f.name] = obj[f.name]
+            elif f.required and f.name not in given:
+                raise MessageError(f"{name}: missing field {f.name!r}")
         try:
             return cls(**given, **kwargs)
         except MessageError as exc:
@@ -353,15 +362,15 @@ class _Wire:
         self.names: tuple[str, ...] = ()
         self.in_python: list[tuple[str, Check]] = []
         self.after: list[tuple[str, Callable[[Any], bool]]] = []
-        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-            check = f.metadata["check"]
-            kind = getattr(check, "spec", _NO_SPEC)
+        for f in _fields_of(cls):
+            kind = getattr(f.check, "spec", _NO_SPEC)
+            # (a field with a default factory is required here: a payload without it goes to the checks)
             spec.append((f.name, kind) if f.default is dataclasses.MISSING else (f.name, kind, f.default))
             self.names += (f.name,)
             if kind is _NO_SPEC:
-                self.in_python.append((f.name, check))
-            elif getattr(check, "after", None) is not None:
-                self.after.append((f.name, check.after))
+                self.in_python.append((f.name, f.check))
+            elif getattr(f.check, "after", None) is not None:
+                self.after.append((f.name, f.check.after))
         struct = msgspec.defstruct(f"{cls.__name__}Wire", spec, kw_only=True)
         self._decoder = msgspec.msgpack.Decoder(struct)
         self._astuple = msgspec.structs.astuple

@@ -168,9 +168,13 @@ msgpack_values = st.recursive(
 
 
 def mutated(msg, data, values) -> bytes:
-    """``msg``'s payload with one to three of its fields (or ``v``) removed or set to a drawn value."""
+    """``msg``'s payload with one to three of its fields (or ``v``) removed or set to a drawn value.
+
+    Two names no message has are among the fields, so some payloads carry unknown fields (which both
+    decode paths skip).
+    """
     d = msg.to_dict()
-    fields = [f.name for f in dataclasses.fields(msg)] + ["v"]
+    fields = [f.name for f in dataclasses.fields(msg)] + ["v", "unknown", "x"]
     for _ in range(data.draw(st.integers(1, 3))):
         field = data.draw(st.sampled_from(fields))
         if data.draw(st.booleans()):
