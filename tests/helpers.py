@@ -1,4 +1,4 @@
-"""Shared test helpers: free loopback ports, buses, service subprocesses."""
+"""Shared test helpers: free loopback ports, buses, service subprocesses, the robot's side of the ROS bridge."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, AsyncIterator, Awaitable, Callable, Sequence
 
@@ -262,3 +263,58 @@ async def scorer_loop(
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task  # a loop that crashed raises here and fails the test
+
+
+# -- the robot's side of the ROS 1 bridge ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One Twist that reached the robot's /cmd_vel key."""
+
+    t: float  # time.monotonic() at arrival
+    key: str
+    vx: float
+    wz: float
+
+    @property
+    def zero(self) -> bool:
+        return self.vx == 0.0 and self.wz == 0.0
+
+
+class RosSide:
+    """Collects what arrives on the bridge's /cmd_vel key (on zenoh's threads), decoded by rosbags, not the base's codec.
+
+    ``strict``: every Twist must leave the axes a planar base does not use at zero, as the base's own do; off for
+    a test where a hostile peer's Twists, which may set every field, reach the robot too.
+    """
+
+    def __init__(self, strict: bool = True) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self._typestore = get_typestore(Stores.ROS1_NOETIC)
+        self._strict = strict
+        self._lock = threading.Lock()
+        self._samples: list[Sample] = []
+
+    def on_payload(self, key: str, payload: bytes) -> None:
+        msg = self._typestore.deserialize_ros1(payload, "geometry_msgs/msg/Twist")
+        if self._strict:
+            assert msg.linear.y == msg.linear.z == msg.angular.x == msg.angular.y == 0.0
+        with self._lock:
+            self._samples.append(Sample(time.monotonic(), key, float(msg.linear.x), float(msg.angular.z)))
+
+    def since(self, t: float) -> list[Sample]:
+        with self._lock:
+            return [s for s in self._samples if s.t > t]
+
+    async def first(self, after: float, pred, what: str, timeout: float = 5.0) -> Sample:
+        """The first sample after ``after`` matching ``pred``; TimeoutError (naming ``what``) if none comes."""
+        deadline = time.monotonic() + timeout
+        while True:
+            found = [s for s in self.since(after) if pred(s)]
+            if found:
+                return found[0]
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"nothing on the ROS key within {timeout} s: {what}")
+            await asyncio.sleep(0.005)

@@ -18,9 +18,7 @@ import contextlib
 import math
 import signal
 import sys
-import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -28,7 +26,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from common.bus import Traffic
 from common.messages import EStop, Scan, Velocity
-from tests.helpers import Proc, endpoint, free_port, put_until, router_bus, wait_alive
+from tests.helpers import Proc, RosSide, Sample, endpoint, free_port, put_until, router_bus, wait_alive
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -42,47 +40,6 @@ PUBLISH_HZ = 20.0
 PERIOD_S = 1.0 / PUBLISH_HZ
 #: Scheduling slack on a loaded 2-core machine (two processes, zenoh threads).
 SLACK_S = 0.35
-
-
-@dataclass(frozen=True)
-class Sample:
-    t: float  # time.monotonic() at arrival
-    key: str
-    vx: float
-    wz: float
-
-    @property
-    def zero(self) -> bool:
-        return self.vx == 0.0 and self.wz == 0.0
-
-
-class RosSide:
-    """Collects what arrives on the bridge's /cmd_vel key (on zenoh's threads)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._samples: list[Sample] = []
-
-    def on_payload(self, key: str, payload: bytes) -> None:
-        msg = TS.deserialize_ros1(payload, "geometry_msgs/msg/Twist")
-        assert msg.linear.y == msg.linear.z == msg.angular.x == msg.angular.y == 0.0
-        with self._lock:
-            self._samples.append(Sample(time.monotonic(), key, msg.linear.x, msg.angular.z))
-
-    def since(self, t: float) -> list[Sample]:
-        with self._lock:
-            return [s for s in self._samples if s.t > t]
-
-    async def first(self, after: float, pred, what: str, timeout: float = 5.0) -> Sample:
-        """The first sample after ``after`` matching ``pred``; TimeoutError (naming ``what``) if none comes."""
-        deadline = time.monotonic() + timeout
-        while True:
-            found = [s for s in self.since(after) if pred(s)]
-            if found:
-                return found[0]
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"nothing on the ROS key within {timeout} s: {what}")
-            await asyncio.sleep(0.005)
 
 
 class Commander:

@@ -67,13 +67,13 @@ from tests.helpers import (
     REPO,
     LineReader,
     Proc,
+    RosSide,
     endpoint,
     free_port,
     processes_with,
     wait_alive,
     wait_for,
 )
-from tests.test_base_service import RosSide
 
 pytestmark = [pytest.mark.slow, pytest.mark.zenoh, pytest.mark.asyncio(loop_scope="module")]
 

@@ -47,8 +47,7 @@ from common.bus import BusUnavailable, Traffic, ZenohBus
 from common.keys import Keys
 from common.messages import EStop, Instruction, Scan, Velocity
 from common.zconfig import BusOptions, zenoh_config
-from tests.helpers import REPO, LineReader, Proc, free_port, wait_alive, wait_for
-from tests.test_base_service import RosSide, Sample
+from tests.helpers import REPO, LineReader, Proc, RosSide, free_port, wait_alive, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -177,25 +176,6 @@ def router(certs: Certs):
 
 
 # -- the robot side of the ROS bridge -------------------------------------------------------------
-
-
-class RobotSide(RosSide):
-    """What reaches the robot's /cmd_vel (the stand-in zenoh-bridge-ros1's subscription), decoded with the base's codec.
-
-    Unlike the base tests' collector it takes any Twist: a hostile peer's may set every field.
-    """
-
-    def __init__(self) -> None:
-        from services.base.ros import TWIST as TWIST_TYPE
-        from services.base.ros import Ros1Codec
-
-        super().__init__()
-        self._codec, self._type = Ros1Codec(), TWIST_TYPE
-
-    def on_payload(self, key: str, payload: bytes) -> None:
-        msg = self._codec.deserialize(payload, self._type)
-        with self._lock:
-            self._samples.append(Sample(time.monotonic(), key, float(msg.linear.x), float(msg.angular.z)))
 
 
 def laser_scan_payload(ranges_m: float) -> bytes:
@@ -370,7 +350,7 @@ async def test_two_sessions_exchange_over_mtls_and_the_router_caps_size(certs: C
 
 async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs: Certs, router: Router):
     port = router.port
-    robot = RobotSide()
+    robot = RosSide(strict=False)  # a hostile peer's Twists may set every field
     figures: dict[str, float] = {}
     counts: dict[str, int] = {"rogue cmd/velocity sent": 0, "rogue raw Twist sent": 0, "rogue releases sent": 0}
     async with bus_as(certs, port, "ros-bridge") as bridge, bus_as(certs, port, "operator") as operator, \

@@ -22,8 +22,8 @@ from common.bus import Traffic
 from common.instruction import CurrentInstruction
 from common.messages import Instruction, Scores, Velocity
 from common.sectors import sector_yaws
-from tests.helpers import Proc, free_port, router_bus
-from tests.test_base_service import SCAN_KEY_AS_THE_BRIDGE_PUBLISHES, TS, TWIST_KEY_AS_THE_BRIDGE_SUBSCRIBES, RosSide, reflexnav, wait_for_alive
+from tests.helpers import Proc, RosSide, free_port, router_bus
+from tests.test_base_service import SCAN_KEY_AS_THE_BRIDGE_PUBLISHES, TS, TWIST_KEY_AS_THE_BRIDGE_SUBSCRIBES, reflexnav, wait_for_alive
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
