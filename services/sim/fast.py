@@ -51,7 +51,6 @@ log = logging.getLogger("sim.fast")
 TICK_S = 0.005
 #: Simulated wall clock at t = 0 (ns): any realistic epoch; stamps only need to be positive.
 EPOCH_NS = 1_800_000_000 * 10**9
-STOP = ZERO  # the robot at rest
 
 
 @dataclass(frozen=True)
@@ -225,7 +224,7 @@ class FastSystem:
         due = {"frame": 0.0, "scan": 0.011, "fusion": 0.023, "base": 0.037}
         frame: _Frame | None = None
         scan: Received[Any] | None = None
-        cmd, cmd_t = STOP, -math.inf
+        cmd, cmd_t = ZERO, -math.inf
         seq = scan_seq = 0
         t = 0.0
         results: list[StepResult] = []
@@ -274,7 +273,7 @@ class FastSystem:
                     out = gate.tick(mono)
                     if out is not None:
                         cmd, cmd_t = out, t
-                following = cmd if t - cmd_t <= cmd_timeout_s and not world.collided else STOP
+                following = cmd if t - cmd_t <= cmd_timeout_s and not world.collided else ZERO
                 world.step(following, TICK_S)
                 t += TICK_S
                 end = watch.update(t, world.pose, world.collided, world.collision_time_s)

@@ -33,12 +33,12 @@ import math
 from dataclasses import dataclass, replace
 
 from common.sectors import wrap_angle
-from services.base.safety import Command as TwistLike  # what step() reads from a command
+from services.base.safety import Command  # what step() reads from a command
 from services.base.safety import Twist  # the command the robot receives, as the base sends it
 from services.fusion.logic import DRIVES
 from services.sim.scene import Obstacle, Scene
 
-__all__ = ["DRIVES", "PHYSICS_HZ", "RobotLimits", "RobotState", "Twist", "TwistLike", "step"]
+__all__ = ["PHYSICS_HZ", "RobotLimits", "RobotState", "Twist", "step"]
 
 PHYSICS_HZ = 50.0
 
@@ -113,7 +113,7 @@ def _advance(state: RobotState, target: tuple[float, float, float], t: float, li
     return RobotState(x, y, yaw, v_prev[0], v_prev[2], v_prev[1])
 
 
-def _target(cmd: TwistLike, drive: str, limits: RobotLimits) -> tuple[float, float, float]:
+def _target(cmd: Command, drive: str, limits: RobotLimits) -> tuple[float, float, float]:
     vx, vy, w = float(cmd.linear_x_mps), float(cmd.linear_y_mps), float(cmd.angular_z_radps)
     if not all(math.isfinite(v) for v in (vx, vy, w)):
         raise ValueError(f"non-finite command ({vx}, {vy}, {w})")
@@ -125,7 +125,7 @@ def _target(cmd: TwistLike, drive: str, limits: RobotLimits) -> tuple[float, flo
 
 def step(
     state: RobotState,
-    cmd: TwistLike,
+    cmd: Command,
     dt_s: float,
     scene: Scene,
     *,

@@ -40,9 +40,9 @@ from common.messages import ENCODINGS, Frame, FrameBuffer
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
 from services.base.safety import ZERO, Twist
+from services.fusion.logic import DRIVES
 from services.sim import render
 from services.sim.lidar import LaserModel
-from services.sim.robot import DRIVES
 from services.sim.scene import Scene, SceneError, load_scene
 from services.sim.world import World
 
@@ -50,7 +50,6 @@ log = logging.getLogger("sim")
 
 #: Longest physics step taken at once (s): a stalled loop does not teleport the robot.
 MAX_STEP_S = 0.1
-STOP = ZERO  # the robot at rest
 
 
 @dataclass(frozen=True)
@@ -153,11 +152,11 @@ class Simulator:
     def command(self) -> Twist:
         """The newest command, or zero when none came for ``cmd_timeout_ms`` (the robot's own timeout)."""
         if self.world.collided and self.settings.freeze_on_collision:
-            return STOP
+            return ZERO
         got = [c.latest() for c in self.commands]
         newest = max((g for g in got if g is not None), key=lambda g: g.received_ns, default=None)
         if newest is None or self.bus.clock.time_ns() - newest.received_ns > self.settings.cmd_timeout_ms * 1e6:
-            return STOP
+            return ZERO
         return newest.msg
 
     async def physics(self) -> None:

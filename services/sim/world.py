@@ -21,8 +21,10 @@ from typing import Sequence
 import numpy as np
 
 from common.sectors import wrap_angle
+from services.base.safety import Command
+from services.fusion.logic import DRIVES
 from services.sim import lidar, render
-from services.sim.robot import DRIVES, PHYSICS_HZ, RobotLimits, RobotState, TwistLike
+from services.sim.robot import PHYSICS_HZ, RobotLimits, RobotState
 from services.sim.robot import step as robot_step
 from services.sim.scene import Obstacle, Scene
 
@@ -90,7 +92,7 @@ class World:
 
     # -- time
 
-    def step(self, cmd: TwistLike, dt_s: float) -> Obstacle | None:
+    def step(self, cmd: Command, dt_s: float) -> Obstacle | None:
         """Follow ``cmd`` for ``dt_s`` s (in physics substeps); returns what was touched, if anything.
 
         The first collision is latched in :attr:`collision`; the robot stays
