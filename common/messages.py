@@ -481,27 +481,7 @@ class Frame(Message):
         """Parse the prefix and header; ``data`` is a view of ``payload`` (no copy). Raises only MessageError."""
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise MessageError(f"Frame: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
-        view = memoryview(payload).cast("B") if isinstance(payload, memoryview) else memoryview(payload)
-        if len(view) < FRAME_PREFIX.size or bytes(view[:4]) != FRAME_MAGIC:
-            first = view[0] if len(view) else None
-            if first is not None and (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
-                raise MessageError(
-                    "Frame: an old-format frame (schema v1: pixels inside one msgpack map); this reader takes "
-                    "schema v2 (header and pixels side by side): update the publisher"
-                )
-            raise MessageError("Frame: not a frame (no RXF2 prefix)")
-        _magic, header_len, offset = FRAME_PREFIX.unpack_from(view)
-        if not FRAME_PREFIX.size + header_len <= offset <= len(view) or header_len > FRAME_HEADER_SPACE:
-            raise MessageError(f"Frame: header of {header_len} bytes and pixels at {offset} do not fit a {len(view)}-byte payload")
-        try:
-            obj = msgpack.unpackb(
-                view[FRAME_PREFIX.size : FRAME_PREFIX.size + header_len], raw=False, strict_map_key=True,
-                max_bin_len=0, max_str_len=4096, max_array_len=0, max_map_len=16, max_ext_len=0,
-            )  # fmt: skip
-        except Exception as exc:
-            raise MessageError(f"Frame: header is not a msgpack map ({type(exc).__name__}: {exc})") from None
-        if not isinstance(obj, dict):
-            raise MessageError(f"Frame: header is a {type(obj).__name__}, not a map")
+        obj, view, offset = split_frame(payload)
         if obj.get("v") != cls.VERSION:
             raise MessageError(f"Frame: schema version v={obj.get('v')!r}, expected {cls.VERSION}")
         size = obj.pop("size", None)
@@ -589,6 +569,37 @@ class FrameBuffer:
         return self._buf
 
 
+def split_frame(payload: bytes | bytearray | memoryview) -> tuple[dict[str, Any], memoryview, int]:
+    """A frame payload's header (its msgpack map, as decoded, bounded), a view of the payload and where the pixels start.
+
+    The one parser of the ``RXF2`` prefix (:class:`Frame`, ``reflexnav status``, the recorder's restamp).
+    Raises only MessageError: no prefix (an old-format frame named as such), a header and offset that do not
+    fit the payload, a header that is not a small msgpack map. The header's fields are not checked here.
+    """
+    view = memoryview(payload).cast("B") if isinstance(payload, memoryview) else memoryview(payload)
+    if len(view) < FRAME_PREFIX.size or bytes(view[:4]) != FRAME_MAGIC:
+        first = view[0] if len(view) else None
+        if first is not None and (0x80 <= first <= 0x8F or first in (0xDE, 0xDF)):
+            raise MessageError(
+                "Frame: an old-format frame (schema v1: pixels inside one msgpack map); this reader takes "
+                "schema v2 (header and pixels side by side): update the publisher"
+            )
+        raise MessageError("Frame: not a frame (no RXF2 prefix)")
+    _magic, header_len, offset = FRAME_PREFIX.unpack_from(view)
+    if not FRAME_PREFIX.size + header_len <= offset <= len(view) or header_len > FRAME_HEADER_SPACE:
+        raise MessageError(f"Frame: header of {header_len} bytes and pixels at {offset} do not fit a {len(view)}-byte payload")
+    try:
+        obj = msgpack.unpackb(
+            view[FRAME_PREFIX.size : FRAME_PREFIX.size + header_len], raw=False, strict_map_key=True,
+            max_bin_len=0, max_str_len=4096, max_array_len=0, max_map_len=16, max_ext_len=0,
+        )  # fmt: skip
+    except Exception as exc:
+        raise MessageError(f"Frame: header is not a msgpack map ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageError(f"Frame: header is a {type(obj).__name__}, not a map")
+    return obj, view, offset
+
+
 def peek_header(payload: bytes | bytearray | memoryview) -> dict[str, Any] | None:
     """The fields of any message payload without its bulk (a frame's header; a small map), or None.
 
@@ -597,8 +608,7 @@ def peek_header(payload: bytes | bytearray | memoryview) -> dict[str, Any] | Non
     try:
         view = memoryview(payload)
         if bytes(view[:4]) == FRAME_MAGIC:
-            _magic, header_len, _offset = FRAME_PREFIX.unpack_from(view)
-            obj = msgpack.unpackb(view[FRAME_PREFIX.size : FRAME_PREFIX.size + min(header_len, FRAME_HEADER_SPACE)])
+            obj, _, _ = split_frame(view)
         else:
             obj = msgpack.unpackb(view, raw=False, max_map_len=_MAX_MAP_LEN, max_array_len=100_000, max_bin_len=16 << 20)
     except Exception:

@@ -26,7 +26,7 @@ from typing import BinaryIO, Callable, Iterator
 import msgpack
 
 from common import keys as _keys
-from common.messages import FRAME_MAGIC, FRAME_PREFIX, MESSAGE_FOR_KEY, peek_header
+from common.messages import FRAME_MAGIC, FRAME_PREFIX, MESSAGE_FOR_KEY, MessageError, peek_header, split_frame
 
 PROFILE = "reflexnav"
 _ROS1_KEY = re.compile(r"^([0-9a-f]+)/([0-9a-f]{32})/(.+)$")
@@ -164,14 +164,10 @@ def restamp(key: str, payload: bytes, shift: Callable[[int], int]) -> bytes:
     """
     if message_type(key) is None:
         return payload
-    view = memoryview(payload)
-    if bytes(view[:4]) == FRAME_MAGIC:
+    if bytes(payload[:4]) == FRAME_MAGIC:
         try:
-            _magic, header_len, offset = FRAME_PREFIX.unpack_from(view)
-            header = msgpack.unpackb(view[FRAME_PREFIX.size : FRAME_PREFIX.size + header_len], raw=False)
-        except Exception:  # a frame that does not parse goes out as it came (its subscribers drop it)
-            return payload
-        if not isinstance(header, dict) or not FRAME_PREFIX.size + header_len <= offset <= len(view):
+            header, view, offset = split_frame(payload)
+        except MessageError:  # a frame that does not parse goes out as it came (its subscribers drop it)
             return payload
         _shift_map(header, shift)
         packed = msgpack.packb(header, use_bin_type=True)
