@@ -171,7 +171,8 @@ async def replay(bus: ZenohBus, path: Path, pattern: str, rate: float, restamp: 
 def replay_main(argv: Sequence[str], prog: str) -> int:
     parser = Parser(prog=prog, description=__doc__)
     parser.add_argument("recording", type=Path, help="an MCAP file written by reflexnav record")
-    parser.add_argument("--rate", type=positive_number(86400), default=1.0, help="playback speed: 1 the recorded pace, 2 twice as fast")
+    parser.add_argument("--rate", type=positive_number(1000, "times the recorded pace"), default=1.0,
+                        help="playback speed: 1 the recorded pace, 2 twice as fast (at most 1000)")  # fmt: skip
     parser.add_argument("--restamp", action="store_true",
                         help="stamp the messages on this clock, as if recorded now (for replaying into fusion)")  # fmt: skip
     _common(parser)
