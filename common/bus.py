@@ -34,7 +34,7 @@ import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, AsyncIterator, Callable, Generic, Iterable, TypeVar
+from typing import Any, AsyncIterator, Awaitable, Callable, Generic, Iterable, TypeVar
 
 from common.clock import Backoff, Clock, SystemClock
 from common.keys import Keys, key_matches
@@ -408,6 +408,18 @@ class Bus(ABC):
         task = self.loop.create_task(coro)
         self._closables.append(_TaskCloser(task))
 
+    def every(self, period_s: float, ask: Callable[[], Awaitable[object]]) -> None:
+        """Await ``ask()`` every ``period_s`` seconds until the bus closes; a round that fails (no router right
+        now, a query that times out) is skipped, and the next one asks again."""
+
+        async def rounds() -> None:
+            while True:
+                await asyncio.sleep(period_s)
+                with contextlib.suppress(Exception):
+                    await ask()
+
+        self.spawn(rounds())
+
     # -- publishing -------------------------------------------------------------------
     def publisher(self, key: str, traffic: Traffic = Traffic.DATA) -> Publisher:
         pub = self._declare_publisher(key, traffic)
@@ -458,20 +470,15 @@ class Bus(ABC):
         tokens._undeclare = self._watch_tokens(pattern, tokens._change)
         self._closables.append(tokens)
         if resync_s:
-            self.spawn(self._resync(tokens, resync_s))
+            self.every(resync_s, lambda: self._resync(tokens, timeout_s=max(1.0, 2 * resync_s)))
         return tokens
 
-    async def _resync(self, tokens: TokenSet, period_s: float) -> None:
-        while True:
-            await asyncio.sleep(period_s)
-            version = tokens.version
-            try:
-                # the answer normally comes in milliseconds; the timeout only bounds a router that is slow to reply
-                alive = await self.alive(tokens.pattern, timeout_s=max(1.0, 2 * period_s))
-            except Exception:  # no router right now: the next round asks again
-                continue
-            if tokens.resync(alive, version):
-                log.debug("liveliness tokens resynchronised", extra={"fields": {"pattern": tokens.pattern}})
+    async def _resync(self, tokens: TokenSet, timeout_s: float) -> None:
+        version = tokens.version
+        # the answer normally comes in milliseconds; the timeout only bounds a router that is slow to reply
+        alive = await self.alive(tokens.pattern, timeout_s=timeout_s)
+        if tokens.resync(alive, version):
+            log.debug("liveliness tokens resynchronised", extra={"fields": {"pattern": tokens.pattern}})
 
     # -- backend hooks ------------------------------------------------------------------
     @abstractmethod

@@ -15,8 +15,6 @@ scores fusion ignores, until the operator speaks again.
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 
 from common.bus import Bus, LatestSubscription, Received
 from common.messages import Instruction
@@ -41,15 +39,8 @@ class CurrentInstruction:
         )
         if serve:
             bus.serve_latest(self.key, self.sub)
-        if refetch_s:
-            bus.spawn(self._refetch(bus, refetch_s))
-
-    async def _refetch(self, bus: Bus, period_s: float) -> None:
-        """Ask the holders again and again (see the module docstring); only a newer id is taken."""
-        while True:
-            await asyncio.sleep(period_s)
-            with contextlib.suppress(Exception):  # no router right now: the next round asks again
-                await bus.fetch_into(self.sub, min(1.0, period_s))
+        if refetch_s:  # ask the holders again and again (see the module docstring); only a newer id is taken
+            bus.every(refetch_s, lambda: bus.fetch_into(self.sub, min(1.0, refetch_s)))
 
     def current(self, key: str | None = None) -> Instruction | None:
         """The newest instruction (on ``key`` when the subscription is a wildcard)."""
