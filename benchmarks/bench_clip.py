@@ -119,7 +119,7 @@ def run(quick: bool) -> list[Row]:
                 Row(f"{arch}: encode one instruction", timed(lambda: m.embed_text("go to the kitchen")) * 1e3, "ms",
                     f"once per instruction (cached); {where}"),
             ]  # fmt: skip
-            del m, loaded
+            m = loaded = None  # this architecture freed before the next one loads
         rows += runtime_rows(band, repeats=repeats, warmup=warmup)
     finally:
         torch.set_num_threads(threads_before)
@@ -128,22 +128,18 @@ def run(quick: bool) -> list[Row]:
 
 
 def build_cpu_model(runtime: str, precision: str, n_split: int, cache: Path):
-    """ViT-B-32 with the same seeded random weights every call, in ``runtime`` at ``precision``, as the service
-    builds it (services/clip/loader.py ``build``), its ONNX export cached in ``cache``."""
+    """ViT-B-32 with the same seeded random weights every call, in ``runtime`` at ``precision`` on the CPU, built by
+    the service's loader (services/clip/loader.py ``build``), its ONNX export cached in ``cache``."""
     import torch
 
-    from services.clip.loader import load_open_clip
-    from services.clip.model import ClipSectorModel
-    from services.clip.runtimes import attach_image_tower
+    from services.clip.backend import ClipContext
+    from services.clip.configuration_open_clip import OpenClipConfig
+    from services.clip.loader import build
 
     torch.manual_seed(0)
-    loaded = load_open_clip(RUNTIME_ARCH, "random", device="cpu", precision="fp32" if runtime == "onnxruntime" else precision)
-    m = ClipSectorModel.from_loaded(loaded, n_split=n_split, overlap=OVERLAP, fit="squash")
-    if runtime == "onnxruntime" or precision == "int8":
-        attach_image_tower(m, runtime=runtime, precision=precision, source=loaded.source, arch=RUNTIME_ARCH,
-                           threads=torch.get_num_threads(), cache_folder=cache)  # fmt: skip
-    m.warm_up()
-    return m
+    config = OpenClipConfig(model=RUNTIME_ARCH, pretrained="random")
+    context = ClipContext(n_split=n_split, overlap=OVERLAP, fit="squash", device="cpu", precision=precision, runtime=runtime)
+    return build(config, context, onnx_cache=cache)
 
 
 def runtime_rows(band: np.ndarray, *, repeats: int, warmup: int) -> list[Row]:

@@ -119,7 +119,7 @@ def run(quick: bool) -> list[Row]:
         t = median_time_s(detect, repeats=repeats, warmup=1)
         note = f"{where}; threshold 0.1, NMS 0.5, max 100; random weights: {count[0]} boxes kept"
         rows.append(Row(f"owlvit {size}: detect() on the band", t * 1e3, "ms", note))
-        del detector, model
+        detector = model = None  # freed before the next size loads
 
     rng = np.random.default_rng(1)
     labels, boxes = _boxes(40, rng)

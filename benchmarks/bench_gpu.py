@@ -87,7 +87,7 @@ def measure(device: str, precision: str, quick: bool) -> list[Row]:
         Row("CLIP N=8: robots at 10 Hz one GPU serves (batched)", 0.1 / t_many * ROBOTS, "robots", "goal >= 8"),
         Row(f"CLIP N=8: {ROBOTS} calls of one frame / one call of {ROBOTS}", t_each / t_many, "x", "same run"),
     ]
-    del m, loaded
+    m = loaded = None  # freed before the cache is emptied
     if cuda:
         torch.cuda.empty_cache()
 
