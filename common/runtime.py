@@ -39,18 +39,30 @@ class RuntimeSettings(Settings):
     def check(self) -> None:
         if not DEVICE_PATTERN.match(self.device):
             raise SettingsError(f"device: {self.device!r} is not one of auto, cpu, mps, cuda, cuda:N")
-        if self.precision == "fp16" and self.device in ("cpu", "mps"):
-            raise SettingsError(f"precision: fp16 needs a CUDA device, not {self.device} (use fp32 or bf16)")
-        if self.precision == "int8" and self.device not in ("auto", "cpu"):
-            raise SettingsError(f"precision: int8 runs on the CPU, not {self.device} (use --device cpu, or fp16 on CUDA)")
+        # ``auto`` is resolved when the model loads, where resolve_precision checks the pair again.
+        problem = None if self.device == "auto" else precision_problem(self.precision, self.device)
+        if problem:
+            raise SettingsError(f"precision: {problem}")
 
 
-def resolve_device(device: str) -> str:
-    """``auto`` → ``cuda`` when torch sees a GPU, else ``cpu``; anything else as given (validated)."""
+def precision_problem(precision: str, device: str) -> str | None:
+    """Why ``precision`` cannot run on the resolved ``device`` (fp16 needs CUDA, int8 the CPU), or None."""
+    if precision == "fp16" and not device.startswith("cuda"):
+        return f"fp16 needs a CUDA device, not {device} (use fp32 or bf16)"
+    if precision == "int8" and device != "cpu":
+        return f"int8 runs on the CPU, not {device} (use --device cpu, or fp16 on CUDA)"
+    return None
+
+
+def resolve_device(device: str, precision: str = "auto") -> str:
+    """``auto`` → ``cpu`` for int8 (it runs nowhere else), else ``cuda`` when torch sees a GPU, else ``cpu``;
+    anything else as given (validated)."""
     if not DEVICE_PATTERN.match(device):
         raise ValueError(f"device {device!r}: expected auto, cpu, mps, cuda or cuda:N")
     if device != "auto":
         return device
+    if precision == "int8":
+        return "cpu"
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
@@ -60,13 +72,11 @@ def resolve_precision(precision: str, device: str) -> str:
     """``auto`` → ``fp16`` on a CUDA device, ``fp32`` elsewhere; ValueError for fp16 off CUDA, int8 off the CPU."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
-    cuda = device.startswith("cuda")
     if precision == "auto":
-        return "fp16" if cuda else "fp32"
-    if precision == "fp16" and not cuda:
-        raise ValueError(f"precision fp16 needs a CUDA device, not {device} (use fp32 or bf16)")
-    if precision == "int8" and device != "cpu":
-        raise ValueError(f"precision int8 runs on the CPU, not {device} (use --device cpu, or fp16 on CUDA)")
+        return "fp16" if device.startswith("cuda") else "fp32"
+    problem = precision_problem(precision, device)
+    if problem:
+        raise ValueError(f"precision {problem}")
     return precision
 
 

@@ -75,15 +75,15 @@ class LoadedClip:
 def resolve_device(device: str, precision: str) -> tuple[Any, Any, str]:
     """(torch.device, input dtype, open_clip precision) for ``--device``/``--precision`` (common.runtime).
 
-    ``int8`` loads fp32 on the CPU (``auto`` picks the CPU for it): the image
-    tower is quantised afterwards (:mod:`services.clip.runtimes`).
+    ``int8`` loads fp32 on the CPU: the image tower is quantised afterwards
+    (:mod:`services.clip.runtimes`).
     """
     import torch
 
     from common.runtime import resolve_device as pick_device
     from common.runtime import resolve_precision, torch_dtype
 
-    dev = torch.device("cpu" if precision == "int8" and device == "auto" else pick_device(device))
+    dev = torch.device(pick_device(device, precision))
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ModelLoadError(f"device {device}: CUDA is not available here (use --device cpu or auto)")
     try:
@@ -191,26 +191,28 @@ def load_open_clip(
     )
 
 
-def build(config: OpenClipConfig, context: ClipContext) -> Any:
+def build(config: OpenClipConfig, context: ClipContext, *, onnx_cache: Path | None = None) -> Any:
     """The ``open_clip`` entry of :data:`services.clip.backend.CLIP_BACKENDS`: a warmed-up ClipSectorModel.
 
     The context's ``runtime`` and ``precision``
     choose where the image tower runs (:mod:`services.clip.runtimes`): int8,
     and every precision of ONNX Runtime, start from the fp32 weights on the
-    CPU, which the agreement guard compares them with.
+    CPU, which the agreement guard compares them with. ``onnx_cache``, when
+    given, is the one folder the ONNX export is cached in (random weights too).
     """
-    from services.clip.runtimes import RUNTIMES
+    from common.runtime import resolve_precision
+    from services.clip.runtimes import check_runtime, onnxruntime_runs_on, onnxruntime_runs_precision
 
     runtime = context.runtime
-    if runtime not in RUNTIMES:
-        raise ModelLoadError(f"--runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+    check_runtime(runtime)
     device, precision = context.device, context.precision
     if runtime == "onnxruntime":
-        if device not in ("auto", "cpu"):
+        if not onnxruntime_runs_on(device):
             raise ModelLoadError(f"--runtime onnxruntime runs on the CPU, not {device}: use --device cpu, or --runtime torch on CUDA")
-        if precision not in ("auto", "fp32", "int8"):
+        if not onnxruntime_runs_precision(precision):
             raise ModelLoadError(f"--runtime onnxruntime runs fp32 or int8, not {precision}: use --runtime torch for {precision}")
-        device, precision = "cpu", "fp32" if precision == "auto" else precision
+        device = "cpu"
+        precision = resolve_precision(precision, device)
     loaded = load_open_clip(
         config.model,
         config.pretrained,
@@ -230,7 +232,8 @@ def build(config: OpenClipConfig, context: ClipContext) -> Any:
         source = loaded.source
         arch = Path(source.value).name if source.kind == "folder" else config.model
         attach_image_tower(
-            model, runtime=runtime, precision=precision, source=source, arch=arch, threads=torch.get_num_threads()
-        )
+            model, runtime=runtime, precision=precision, source=source, arch=arch, threads=torch.get_num_threads(),
+            cache_folder=onnx_cache,
+        )  # fmt: skip
     model.warm_up()
     return model

@@ -23,6 +23,7 @@ Build one with :func:`services.clip.loader.load_open_clip` and
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import statistics
 import time
@@ -40,6 +41,14 @@ from services.clip.crops import FIT_MODES, fit_bands
 log = logging.getLogger("clip.model")
 
 TEXT_CACHE_SIZE = 16
+
+
+@functools.cache
+def _timing_band() -> np.ndarray:
+    """The seeded random 2000 x 500 band :meth:`ClipSectorModel.time_score` times by default, made once."""
+    band = np.random.default_rng(0).integers(0, 256, (500, 2000, 3), dtype=np.uint8)
+    band.flags.writeable = False
+    return band
 
 
 class ClipSectorModel:
@@ -233,7 +242,7 @@ class ClipSectorModel:
         """Median seconds of :meth:`score` on one ``band`` (default: a 2000 x 500 one) at ``n_split`` sectors,
         after one warm-up call; leaves the model at ``n_split``."""
         if band is None:
-            band = np.random.default_rng(0).integers(0, 256, (500, 2000, 3), dtype=np.uint8)
+            band = _timing_band()
         self.n_split = n_split
         times = []
         with self._throw_away_instruction():

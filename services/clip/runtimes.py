@@ -45,6 +45,8 @@ if TYPE_CHECKING:
 log = logging.getLogger("clip.runtime")
 
 RUNTIMES = ("torch", "onnxruntime")
+#: The resolved precisions :func:`attach_image_tower` runs: all of ONNX Runtime's, and torch's int8.
+PRECISIONS = ("fp32", "int8")
 #: The smallest cosine between int8 and fp32 embeddings of the probe crops that int8 may have.
 INT8_MIN_COSINE = 0.995
 PROBE_COUNT = 8
@@ -73,6 +75,22 @@ def probe_crops(size_hw: tuple[int, int], count: int = PROBE_COUNT, seed: int = 
     return out
 
 
+def check_runtime(runtime: str) -> None:
+    """ModelLoadError unless ``runtime`` is one of :data:`RUNTIMES`."""
+    if runtime not in RUNTIMES:
+        raise ModelLoadError(f"--runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
+
+
+def onnxruntime_runs_on(device: str) -> bool:
+    """Whether ONNX Runtime can run on ``--device``: the CPU only (``auto`` becomes the CPU)."""
+    return device in ("auto", "cpu")
+
+
+def onnxruntime_runs_precision(precision: str) -> bool:
+    """Whether ONNX Runtime can run ``--precision``: fp32 or int8 (``auto`` is fp32 on the CPU)."""
+    return precision == "auto" or precision in PRECISIONS
+
+
 def attach_image_tower(
     model: ClipSectorModel,
     *,
@@ -91,9 +109,8 @@ def attach_image_tower(
     """
     import torch
 
-    if runtime not in RUNTIMES:
-        raise ModelLoadError(f"--runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
-    if precision not in ("fp32", "int8"):
+    check_runtime(runtime)
+    if precision not in PRECISIONS:
         raise ModelLoadError(f"--runtime {runtime} with --precision {precision}: {runtime} runs fp32 or int8 here")
     probe = probe_crops(model.input_hw)
     with torch.inference_mode():

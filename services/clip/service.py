@@ -42,7 +42,7 @@ from common.scorer import EXIT_NO_MODEL, ModelUnavailable, run_scorer
 from common.settings import SettingsError, backend, backend_config, setting
 from services.clip.backend import CLIP_BACKENDS, ClipContext
 from services.clip.crops import FIT_MODES
-from services.clip.runtimes import RUNTIMES
+from services.clip.runtimes import RUNTIMES, onnxruntime_runs_on, onnxruntime_runs_precision
 
 log = logging.getLogger("clip")
 
@@ -85,9 +85,9 @@ class Settings(RuntimeSettings):
             what = "n_split: auto" if auto else f"runtime: {self.runtime}"
             raise SettingsError(f"{what} applies to the open_clip backend, not to {self.clip_backend}")
         if self.runtime == "onnxruntime":
-            if self.device not in ("auto", "cpu"):
+            if not onnxruntime_runs_on(self.device):
                 raise SettingsError(f"runtime: onnxruntime runs on the CPU, not {self.device} (use --runtime torch on CUDA)")
-            if self.precision in ("fp16", "bf16"):
+            if not onnxruntime_runs_precision(self.precision):
                 raise SettingsError(f"precision: {self.precision} runs in the torch runtime; onnxruntime runs fp32 or int8")
 
     @property
