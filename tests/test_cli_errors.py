@@ -53,6 +53,7 @@ CASES = {
     "fusion drive": ([PY, "-m", "services.fusion", "--drive", "tank"], {}, ["--drive", "diff", "omni"]),
     "clip n-split 0": ([PY, "-m", "services.clip", "--n-split", "0"], {}, ["--n-split", "'auto'"]),
     "clip n-split env 0": ([PY, "-m", "services.clip"], {"REFLEXNAV_CLIP_N_SPLIT": "0"}, ["REFLEXNAV_CLIP_N_SPLIT", "'auto'"]),
+    "replay rate": (CLI + ["replay", "run.mcap", "--rate", "5000"], {}, ["--rate", "1000", "recorded pace"]),
     "clip onnxruntime on cuda": (
         [PY, "-m", "services.clip", "--runtime", "onnxruntime", "--device", "cuda"], {}, ["runtime", "onnxruntime", "CPU"]
     ),
