@@ -220,6 +220,8 @@ def first_of(items: list[Any], pred: Callable[[Any], bool]) -> Any | None:
 
 #: Fusion tracking on both scorers.
 ALL_TRACKING = lambda v: v.mode == "all" and v.reason == "track"  # noqa: E731
+#: Freezes drill 4c may take to see its premise (holders that disagree just after the thaw).
+PREMISE_TRIES = 3
 
 
 class Rig:
@@ -603,33 +605,49 @@ async def test_instructions_missed_while_the_scorers_are_frozen_reach_them_after
     """Frozen scorers (a GPU box cut off) miss the operator's newest instructions: once back, they catch up by themselves.
 
     While the scorers are frozen, frames pile up on their links and instructions sent meanwhile are dropped
-    on the way (a 2 s burst at 10,000/s makes sure of it): fusion and the router hold the newest, the
-    scorers an older one, whose scores fusion ignores. Every holder asks the others again every second
-    (common/instruction.py), so the scorers take the newest and mode all resumes.
+    on the way (a 2 s burst at 10,000/s makes sure of it), so just after the thaw the holders (fusion, the
+    scorers, this test's bus) disagree: each holds the newest that reached it, the scorers an older one,
+    whose scores fusion ignores. That is the drill's premise. It does not arise every time: with a core kept
+    busy, a thawed scorer sometimes caught up before it answered the probe, or the flood's last ids were
+    dropped on every link alike, or no holder answered the probe in time. So the freeze is tried up to
+    :data:`PREMISE_TRIES` times, and when the premise never arises the drill is skipped, saying so, rather
+    than passed. Every holder asks the others again every second (common/instruction.py), so all of them
+    take the newest any of them holds, and mode all resumes.
     """
-    await rig.ensure_moving()
     figures: dict[str, Any] = {}
-    t_stop = time.time_ns()
-    rig.signal("clip", signal.SIGSTOP)
-    rig.signal("detic", signal.SIGSTOP)
-    try:
-        _, _, report = await run_flooder(
-            rig, "--kind", "instructions", "--rate-hz", "10000", "--priority", "real-time", "--seconds", "2",
-            "--first-id", str(rig._ins_id + 1),
-        )  # fmt: skip
-        rig._ins_id = report["last_id"]
-        rig.instruction = Instruction(report["last_id"], INSTRUCTION, time.time_ns())
-        await asyncio.sleep(max(0.0, 3.0 - (time.time_ns() - t_stop) / 1e9))
-    finally:
-        t_cont = time.time_ns()
-        rig.signal("clip", signal.SIGCONT)
-        rig.signal("detic", signal.SIGCONT)
-    held = await rig.bus.query(rig.bus.keys.cmd_instruction, Instruction.decode, timeout_s=1.0)
-    figures["instruction ids held just after the thaw (behind the newest)"] = sorted(
-        report["last_id"] - r.msg.id for r in held
-    )
+    for attempt in range(1, PREMISE_TRIES + 1):
+        await rig.ensure_moving()
+        t_stop = time.time_ns()
+        rig.signal("clip", signal.SIGSTOP)
+        rig.signal("detic", signal.SIGSTOP)
+        try:
+            _, _, report = await run_flooder(
+                rig, "--kind", "instructions", "--rate-hz", "10000", "--priority", "real-time", "--seconds", "2",
+                "--first-id", str(rig._ins_id + 1),
+            )  # fmt: skip
+            rig._ins_id = report["last_id"]
+            rig.instruction = Instruction(report["last_id"], INSTRUCTION, time.time_ns())
+            await asyncio.sleep(max(0.0, 3.0 - (time.time_ns() - t_stop) / 1e9))
+        finally:
+            t_cont = time.time_ns()
+            rig.signal("clip", signal.SIGCONT)
+            rig.signal("detic", signal.SIGCONT)
+        held = [r.msg.id for r in await rig.bus.query(rig.bus.keys.cmd_instruction, Instruction.decode, timeout_s=2.0)]
+        figures[f"try {attempt}: ids held just after the thaw (behind the newest sent)"] = sorted(report["last_id"] - i for i in held)
+        if len(set(held)) > 1:
+            break
+    else:
+        pytest.skip(f"drill 4c's premise (holders that disagree just after the thaw) did not arise: {figures}")
     track = await rig.first_velocity(t_cont, ALL_TRACKING, 10.0, "fusion tracks on both scorers again")
-    figures["thaw -> both scorers on the newest instruction, mode all (s)"] = (track.stamp_ns - t_cont) / 1e9
+    figures["thaw -> mode all (s)"] = (track.stamp_ns - t_cont) / 1e9
+    newest, deadline = max(held), time.monotonic() + 10.0
+    while True:
+        now_held = [r.msg.id for r in await rig.bus.query(rig.bus.keys.cmd_instruction, Instruction.decode, timeout_s=1.0)]
+        if len(now_held) >= len(held) and min(now_held) >= newest:
+            break
+        assert time.monotonic() < deadline, f"holders still behind the newest held ({newest}): {sorted(now_held)}; {figures}"
+        await asyncio.sleep(0.1)
+    figures["thaw -> every holder on the newest held (s)"] = (time.time_ns() - t_cont) / 1e9
     print(figures_line("drill 4c: instructions missed while the scorers are frozen", figures))
 
 
