@@ -15,7 +15,6 @@ scores fusion ignores, until the operator speaks again.
 
 from __future__ import annotations
 
-
 from common.bus import Bus, LatestSubscription, Received
 from common.messages import Instruction
 

@@ -359,14 +359,14 @@ class _Wire:
     def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
         spec: list[tuple[Any, ...]] = [("v", Literal[cls.VERSION])]  # type: ignore[valid-type]
-        self.names: tuple[str, ...] = ()
+        fields = _fields_of(cls)
+        self.names = tuple(f.name for f in fields)
         self.in_python: list[tuple[str, Check]] = []
         self.after: list[tuple[str, Callable[[Any], bool]]] = []
-        for f in _fields_of(cls):
+        for f in fields:
             kind = getattr(f.check, "spec", _NO_SPEC)
             # (a field with a default factory is required here: a payload without it goes to the checks)
             spec.append((f.name, kind) if f.default is dataclasses.MISSING else (f.name, kind, f.default))
-            self.names += (f.name,)
             if kind is _NO_SPEC:
                 self.in_python.append((f.name, f.check))
             elif getattr(f.check, "after", None) is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import os
 import signal
@@ -282,6 +283,14 @@ class Sample:
         return self.vx == 0.0 and self.wz == 0.0
 
 
+@functools.cache
+def ros1_typestore() -> Any:
+    """rosbags' ROS 1 (Noetic) types, built once: the tests' own decoder, independent of the base's codec."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC)
+
+
 class RosSide:
     """Collects what arrives on the bridge's /cmd_vel key (on zenoh's threads), decoded by rosbags, not the base's codec.
 
@@ -290,9 +299,7 @@ class RosSide:
     """
 
     def __init__(self, strict: bool = True) -> None:
-        from rosbags.typesys import Stores, get_typestore
-
-        self._typestore = get_typestore(Stores.ROS1_NOETIC)
+        self._typestore = ros1_typestore()
         self._strict = strict
         self._lock = threading.Lock()
         self._samples: list[Sample] = []

@@ -22,15 +22,14 @@ import time
 
 import numpy as np
 import pytest
-from rosbags.typesys import Stores, get_typestore
 
 from common.bus import Traffic
 from common.messages import EStop, Scan, Velocity
-from tests.helpers import Proc, RosSide, Sample, endpoint, free_port, put_until, router_bus, wait_alive
+from tests.helpers import Proc, RosSide, Sample, endpoint, free_port, put_until, ros1_typestore, router_bus, wait_alive
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
-TS = get_typestore(Stores.ROS1_NOETIC)
+TS = ros1_typestore()
 TWIST_KEY_AS_THE_BRIDGE_SUBSCRIBES = "67656f6d657472795f6d7367732f5477697374/9f195f881246fdfa2798d1d3eebca84a/*/cmd_vel"
 SCAN_KEY_AS_THE_BRIDGE_PUBLISHES = (
     b"sensor_msgs/LaserScan".hex() + "/" + TS.generate_msgdef("sensor_msgs/msg/LaserScan")[1] + "/*/base_scan"
