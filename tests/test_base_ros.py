@@ -280,8 +280,11 @@ async def test_estop_on_the_bus_zeroes_at_once_and_holds(side):
         assert all(t == (0.0,) * 6 for t in twists(side, received)[n:])
         # A release stamped far from the base's clock (a replay, a broken clock): refused, still latched.
         bus.put(bus.keys.cmd_estop, EStop(stamp_ns=now() + 60 * 10**9, engaged=False))
+        held = await bus.query(bus.keys.cmd_estop, EStop.decode)
+        assert held and all(r.msg.engaged for r in held), held  # the base still holds the engage
         bus.put(bus.keys.cmd_velocity, cmd)
-        await asyncio.sleep(0.1)
+        m = len(received)
+        await wait_for(lambda: len(received) >= m + 5, 2.0, "five ticks after the command")  # it had its chance
         assert all(t == (0.0,) * 6 for t in twists(side, received)[n:])
         bus.put(bus.keys.cmd_estop, EStop(stamp_ns=now(), engaged=False))  # a sane clock's release
         await command_until(bus, cmd, lambda: twists(side, received)[-1][0] == 0.3, "resumed")

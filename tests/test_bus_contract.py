@@ -27,18 +27,38 @@ async def test_latest_roundtrip_and_fields(bus_pair):
 
 
 async def test_queued_keeps_order_and_bounds_depth(bus_pair):
+    """A consumer that falls behind keeps the newest ``depth`` commands, in order, and counts what it lost.
+
+    The commands go out one at a time, each once the last one is stored: control traffic is sent with
+    congestion control DROP, and a burst of 20 puts in a row loses its tail in the sender's own queue when
+    zenoh's sending thread does not get a core for a millisecond (measured with a core kept busy: 2 of 10
+    bursts lost 12 and 18 commands). What is checked is the subscription's queue, which never gets read
+    meanwhile, so it overflows all the same.
+    """
     a, b = bus_pair
-    sub = b.subscribe_queued(b.keys.cmd_velocity, Velocity.decode, depth=5)
+    warm_ups: list[Velocity] = []  # commands 0, counted as decoded (before they are stored)
+
+    def decode(payload: bytes) -> Velocity:
+        msg = Velocity.decode(payload)
+        if msg.frame_seq == 0:
+            warm_ups.append(msg)
+        return msg
+
+    def stored() -> int:
+        """Commands 1.. stored so far; never more than there are (a warm-up counts before it is stored)."""
+        return sub.received - len(warm_ups)
+
+    sub = b.subscribe_queued(b.keys.cmd_velocity, decode, depth=5)
     pub = a.publisher(a.keys.cmd_velocity, Traffic.CONTROL)
     await put_until(lambda: pub.put(vel(0)), sub.next)
-    while True:  # drain what the warm-up left
+    while True:  # drain what the warm-up left (a straggler still in flight comes before command 1)
         try:
             await sub.next(timeout=0.2)
         except TimeoutError:
             break
     for i in range(1, 21):
         pub.put(vel(i))
-    await wait_for(lambda: sub.received >= 21, 5.0, "20 commands received")
+        await wait_for(lambda: stored() >= i, 5.0, f"command {i} stored")
     seqs = [(await sub.next(timeout=1.0)).msg.frame_seq for _ in range(5)]
     assert seqs == [16, 17, 18, 19, 20]  # the newest `depth`, in order
     assert sub.overflowed >= 15

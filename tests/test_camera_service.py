@@ -12,12 +12,13 @@ import cv2
 import numpy as np
 import pytest
 
-from common.messages import Frame
+from common.messages import Frame, encode_jpeg
 from common.settings import SettingsError
 from services.camera import service
 from services.camera.calibration import Calibration
 from services.camera.configuration_sources import ImagesConfig
 from services.camera.service import Settings
+from services.camera.sources import Grabbed, Jpeg
 from services.camera.stitch import render_dual_fisheye
 from services.camera.synthetic import SyntheticBand
 from tests.helpers import Proc, free_port, memory_pair, router_bus, wait_for
@@ -216,3 +217,30 @@ async def test_service_publishes_bands_at_the_requested_rate_over_zenoh(tmp_path
     assert np.median(stamps) > 0.8 / rate_hz  # the cap holds at the source's clock too
     gaps = np.diff([t for t, _ in window])
     assert gaps.max() < 4.0 / rate_hz, f"a {gaps.max():.2f} s gap: the stream stalled"  # steady, not bursts
+
+
+def _red_and_blue(order: str) -> np.ndarray:
+    """A band whose left half is red and right half blue, its channels in ``order``."""
+    rgb = np.zeros((SMALL["height"], SMALL["width"], 3), np.uint8)
+    rgb[:, : SMALL["width"] // 2] = (220, 30, 30)
+    rgb[:, SMALL["width"] // 2 :] = (30, 30, 220)
+    return rgb if order == "rgb" else np.ascontiguousarray(rgb[:, :, ::-1])
+
+
+@pytest.mark.parametrize("encoding", ["raw", "jpeg"])
+@pytest.mark.parametrize("source", ["bgr", "rgb", "compressed"])
+def test_every_encoding_keeps_the_sources_channel_order(encoding, source):
+    """Red stays red: a BGR source (OpenCV), an RGB one (synthetic) and a JPEG source, raw or JPEG on the wire."""
+    if source == "compressed":
+        grabbed = Grabbed(Jpeg(encode_jpeg(_red_and_blue("rgb"), "rgb", 95)), 1, 0, order="bgr")  # decodes to RGB
+    else:
+        grabbed = Grabbed(_red_and_blue(source), 1, 0, order=source)
+    settings = Settings(encoding=encoding, **SMALL)
+    pipeline = service.Pipeline(settings, Calibration(), "test", "band")
+    frame = Frame.decode(pipeline.process(grabbed, seq=1))
+    assert frame.encoding == {"raw": "bgr8" if source == "bgr" else "rgb8", "jpeg": "jpeg"}[encoding]
+    image = frame.image().astype(int)  # RGB
+    left, right = image[:, 20:180].reshape(-1, 3).mean(axis=0), image[:, 220:380].reshape(-1, 3).mean(axis=0)
+    assert left[0] > left[2] + 150 and right[2] > right[0] + 150, (left, right)
+    fisheye = Frame.decode(pipeline.fisheye(grabbed, seq=1)).image().astype(int)  # frames/fisheye: JPEG of the source
+    assert fisheye[:, 20:180, 0].mean() > fisheye[:, 20:180, 2].mean() + 150

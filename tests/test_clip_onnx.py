@@ -34,7 +34,7 @@ from common.settings import SettingsError  # noqa: E402
 from services.clip import onnx_runtime, service  # noqa: E402
 from services.clip.configuration_open_clip import OpenClipConfig  # noqa: E402
 from services.clip.offline import SavedClip, save_random_clip  # noqa: E402
-from services.clip.runtimes import INT8_MIN_COSINE  # noqa: E402
+from services.clip.runtimes import INT8_MIN_COSINE, probe_crops  # noqa: E402
 from services.clip.service import AUTO, Settings, choose_n_split, load_model  # noqa: E402
 from tests.helpers import (  # noqa: E402
     LineReader,
@@ -202,6 +202,59 @@ def test_a_truncated_or_other_weights_cache_is_rebuilt_never_trusted(weights, tm
     load(weights, runtime="onnxruntime", precision="fp32")
     after = exports(folder)
     assert len(after) == 2 and not set(after) & set(before), (before, after)
+
+
+def test_a_cache_file_changed_in_place_is_caught_by_its_digest(weights, caplog):
+    """Same size, other bytes (a bad disk, a partial overwrite): the digest refuses it, and it is made again."""
+    folder = weights.checkpoint.parent
+    load(weights, runtime="onnxruntime", precision="int8")
+    (int8,) = folder.glob("*.int8.onnx")
+    changed = bytearray(int8.read_bytes())
+    middle = len(changed) // 2
+    changed[middle : middle + 8] = bytes(b ^ 0xFF for b in changed[middle : middle + 8])
+    int8.write_bytes(changed)
+    with caplog.at_level(logging.WARNING, logger="clip.onnx"):
+        m = load(weights, runtime="onnxruntime", precision="int8")
+    assert "its digest is not the one recorded" in caplog.text
+    assert m.precision == "int8" and m.describe()["onnx"].startswith("rebuilt: its digest is not the one recorded")
+    assert int8.read_bytes() != bytes(changed)  # a new file, not the changed one
+
+
+def test_an_fp32_export_slightly_off_torch_is_exported_again(weights, tmp_path, caplog):
+    """ONNX fp32 must reproduce torch fp32 to a cosine of 0.99999 on the probe crops.
+
+    An export of nearly the same weights (the projection nudged: a cosine of about 0.999), its size and digest
+    recorded as these weights' own, is refused and exported again.
+    """
+    folder = weights.checkpoint.parent
+    load(weights, runtime="onnxruntime", precision="fp32")
+    (fp32,) = folder.glob("*.fp32.onnx")
+    meta = folder / fp32.name.replace(".fp32.onnx", ".json")
+    state = torch.load(weights.checkpoint, weights_only=True)
+    proj = state["visual.proj"]
+    state["visual.proj"] = proj + 0.03 * proj.std() * torch.randn(proj.shape, generator=torch.Generator().manual_seed(1))
+    (tmp_path / "near").mkdir()
+    near = SavedClip(weights.name, weights.config, tmp_path / "near" / "tiny-clip.pt", weights.hub_folder)
+    torch.save(state, near.checkpoint)
+    load(near, runtime="onnxruntime", precision="fp32")
+    (near_fp32,) = (tmp_path / "near").glob("*.fp32.onnx")
+
+    torch_fp32 = load(weights)
+    probe = probe_crops(torch_fp32.input_hw)
+    with torch.inference_mode():
+        reference = torch_fp32.model.encode_image(torch_fp32.to_input(probe)).float()
+    cosine = onnx_runtime.min_cosine(onnx_runtime.OnnxImageEncoder(near_fp32, 1)(probe), reference)
+    assert 0.995 < cosine < 0.9999, cosine  # the premise: close, yet short of the bound
+
+    shutil.copy(near_fp32, fp32)
+    recorded = json.loads(meta.read_text())
+    recorded["files"]["fp32"] = {"size": fp32.stat().st_size, "blake2b": onnx_runtime.file_digest(fp32)}
+    meta.write_text(json.dumps(recorded))
+    with caplog.at_level(logging.WARNING, logger="clip.onnx"):
+        m = load(weights, runtime="onnxruntime", precision="fp32")
+    assert "differs from torch" in caplog.text and m.describe()["onnx"].endswith("exported fp32")
+    crops = torch_fp32.fit_crops(bands(1)).copy()
+    assert cosines(m.embed_crops(crops), torch_fp32.embed_crops(crops)).min() >= 0.99999
 
 
 def test_a_weights_folder_that_is_not_writable_falls_back_to_the_user_cache(weights, tmp_path, monkeypatch, caplog):

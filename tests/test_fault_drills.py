@@ -765,9 +765,11 @@ def stream_gaps(rig: Rig, lo: float, hi: float) -> tuple[float, float]:
 async def test_a_200_mb_payload_is_refused_and_the_command_streams_keep_their_period(rig: Rig):
     """Three 200 MB puts on frames/equirect: none is delivered, and no command is lost meanwhile.
 
-    With the defaults a session accepts at most 16 MiB (common/zconfig.py); a 200 MB put does not even
-    leave its sender whole (zenoh drops it in the sender's own queue: measured, none arrives even with
-    the cap lifted), and what would get through is refused by the cap (a 20 MB frame: drill 5).
+    With the defaults a session accepts at most 16 MiB (common/zconfig.py, ``MAX_MESSAGE_BYTES``, set on
+    every session: the router's and each subscriber's). The flooder sends with congestion control BLOCK,
+    so every put leaves it whole and reaches the router: the cap is what refuses it (with the cap lifted
+    all three are delivered, measured; sent with DROP none would arrive either way, since zenoh drops a
+    200 MB put in the sender's own queue, and the drill would not test the cap).
 
     Each attempt is compared with the 3 s just before it: on a host busy with other work the streams can
     hiccup without any payload, and such a control window says nothing. An attempt counts once its control
@@ -1088,6 +1090,8 @@ def flood_main(argv: list[str]) -> int:
 
 
 async def _flood(args: argparse.Namespace) -> int:
+    import zenoh
+
     # A flood comes from another host (an operator's laptop, a GPU box): here it shares the services' two
     # cores, so it yields the CPU to them, and what the drill measures is the services' handling of it.
     os.nice(10)
@@ -1095,7 +1099,6 @@ async def _flood(args: argparse.Namespace) -> int:
     bus = ZenohBus(zenoh_config(opts), keys=Keys(), describe=args.connect, shm=opts.shm)
     rng = np.random.default_rng(0)
     async with bus:
-        await asyncio.sleep(0.5)  # let the router learn this session's routes
         if args.kind == "instructions":
             key = bus.keys.cmd_instruction
             garbage = [rng.bytes(int(n)) for n in rng.integers(1, 200, 64)]
@@ -1110,6 +1113,11 @@ async def _flood(args: argparse.Namespace) -> int:
         else:
             blob = bytes(args.bytes)
             key = bus.keys.frames_equirect
+        # Until this session knows a subscriber of the key: the router has told it the routes (a put before
+        # that goes nowhere).
+        matching = bus.session.declare_publisher(key)
+        await wait_for(lambda: matching.matching_status.matching, 10.0, f"a subscriber of {key}")
+        matching.undeclare()
         sent, next_id, start = 0, args.first_id, time.monotonic()
         flush = bus.flush
         start_ns = time.time_ns()
@@ -1133,8 +1141,8 @@ async def _flood(args: argparse.Namespace) -> int:
             elif args.kind == "frames":
                 bus.put(key, frame.seal(seq=sent, stamp_ns=time.time_ns(), source="flood"))
                 sent += 1
-            else:
-                bus.put(key, blob)
+            else:  # BLOCK: the whole payload leaves this session (see drill 6)
+                await asyncio.to_thread(bus.session.put, key, blob, congestion_control=zenoh.CongestionControl.BLOCK)
                 sent += 1
                 await asyncio.sleep(0.2)
         end_ns = time.time_ns()

@@ -235,3 +235,58 @@ def test_scores_and_scans_from_a_skewed_clock_are_not_fresh_and_are_reported(clo
     scan = Received(scan.key, dataclasses.replace(scan.msg, stamp_ns=scan.msg.stamp_ns + skew_ns), scan.received_ns)
     d = step(ctl, clock, scan=scan, **good)
     assert d.velocity.reason == "blocked" and "no fresh scan" in d.note and "sensors/scan" in ctl.skew_ns
+
+
+def test_a_target_far_to_the_right_turns_in_place(clock):
+    """The paper's gate is |θ| < turn_threshold_rad: far right (θ < −0.6) turns without driving forward."""
+    ctl = ReflexController(ControlParams())
+    v = step(ctl, clock, clip=scores(clock, RIGHT), detic=scores(clock, RIGHT, "detic")).velocity
+    assert v.reason == "track" and v.heading_rad < -0.6
+    assert v.linear_x_mps == 0.0 and v.angular_z_radps == pytest.approx(0.5 * v.heading_rad)
+
+
+def test_the_corridor_is_the_half_width_plus_the_margin(clock):
+    """A post 0.33 m to the side of the path: clear of the 0.3 m half-width, inside the 0.05 m margin."""
+    post = [(0.5, 0.33)]
+    ahead = dict(clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
+    d = step(ReflexController(ControlParams()), clock, scan=fresh_scan(clock, points=post), **ahead)
+    assert d.velocity.reason == "blocked" and d.velocity.linear_x_mps == 0.0 and "obstacle" in d.note
+    no_margin = ReflexController(ControlParams(margin_m=0.0))
+    assert step(no_margin, clock, scan=fresh_scan(clock, points=post), **ahead).velocity.reason == "track"
+    wider = ReflexController(ControlParams(robot_half_width_m=0.25, margin_m=0.1))  # the sum is what counts
+    assert step(wider, clock, scan=fresh_scan(clock, points=post), **ahead).velocity.reason == "blocked"
+
+
+def test_an_omni_base_is_not_blocked_by_what_lies_behind_its_travel(clock):
+    """Only sector 2 stands out: the omni base translates along ψ_2 = 67.5°; a post behind that line stays behind."""
+    one = [0.1] * 8
+    one[2] = 1.0
+    ctl = ReflexController(ControlParams(drive="omni"))
+    psi = 3 * math.pi / 8
+    d, n = np.array([math.cos(psi), math.sin(psi)]), np.array([math.sin(psi), -math.cos(psi)])
+    behind = tuple(-0.1 * d + 0.3 * n)  # 0.1 m behind the travel line's start, 0.3 m to its side
+    ahead = tuple(0.5 * d + 0.3 * n)  # the same, 0.5 m along it
+    both = dict(clip=scores(clock, one), detic=scores(clock, one, "detic"))
+    v = step(ctl, clock, scan=fresh_scan(clock, points=[behind]), **both).velocity
+    assert v.reason == "track" and v.heading_rad == pytest.approx(psi)
+    assert math.hypot(v.linear_x_mps, v.linear_y_mps) == pytest.approx(0.3)
+    assert step(ctl, clock, scan=fresh_scan(clock, points=[ahead]), **both).velocity.reason == "blocked"
+
+
+def test_scores_over_different_sectors_are_not_fused(clock):
+    """Clip and Detic scoring different sectors (a scorer with another n_split or yaws) stop, saying why."""
+    ctl = ReflexController(ControlParams())
+    turned = tuple(float(y) for y in sector_yaws(8) - math.pi / 8)  # the same count, each half a sector off
+    detic = scores(clock, AHEAD, "detic")
+    detic = Received(detic.key, dataclasses.replace(detic.msg, sector_yaw_rad=turned), detic.received_ns)
+    d = step(ctl, clock, clip=scores(clock, AHEAD), detic=detic)
+    assert d.velocity.reason == "stale" and d.velocity.is_zero and "n_split" in d.note
+
+
+def test_scores_over_different_sector_counts_are_not_fused(clock):
+    """8 sectors against 6 (clip --n-split auto beside detic's 8): stop and say so, never raise out of the loop."""
+    ctl = ReflexController(ControlParams())
+    six = Scores("detic", 1, clock.time_ns(), clock.time_ns(), GO.id, tuple(sector_yaws(6).tolist()),
+                 (0.5,) * 6, (0.1, 0.1, 1.0, 1.0, 0.1, 0.1), compute_ms=1.0)  # fmt: skip
+    d = step(ctl, clock, clip=scores(clock, AHEAD), detic=Received("scores/detic", six, clock.time_ns()))
+    assert d.velocity.reason == "stale" and d.velocity.is_zero and "n_split" in d.note

@@ -208,3 +208,20 @@ def test_stop_distance_is_strict_at_its_boundary():
     edge = fetch_scan(points=[(0.5, HALF)])
     assert not corridor(edge, 0.0, HALF + 1e-6, 0.7).clear
     assert corridor(edge, 0.0, HALF - 1e-3, 0.7).clear
+
+
+def test_the_turn_threshold_bounds_the_heading_on_both_sides():
+    """|θ| < threshold: a target far to the right is as far off as one far to the left."""
+    assert diff_drive(-0.61, 0.3, 0.6, 0.5) == pytest.approx((0.0, -0.305))
+    assert diff_drive(0.61, 0.3, 0.6, 0.5) == pytest.approx((0.0, 0.305))
+    assert diff_drive(-0.59, 0.3, 0.6, 0.5) == pytest.approx((0.3, -0.295))
+    assert diff_drive(-math.pi, 0.3, 0.6, 0.5)[0] == 0.0  # straight behind
+
+
+def test_what_lies_behind_the_travel_direction_does_not_block():
+    """The corridor runs ahead of the robot only: an omni base moving left is not stopped by a post on its right."""
+    scan = fetch_scan(points=[(0.1, -0.5)])  # 0.5 m to the right, 0.1 m ahead of the base centre
+    assert corridor(scan, 0.0, HALF, 0.7).clear
+    assert corridor(scan, math.pi / 2, HALF, 0.7).clear  # moving left: it is 0.5 m behind the travel direction
+    gate = corridor(scan, -math.pi / 2, HALF, 0.7)  # moving right: it is 0.5 m ahead
+    assert not gate.clear and gate.nearest_m == pytest.approx(0.5, abs=0.01)

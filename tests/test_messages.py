@@ -23,6 +23,7 @@ from common.messages import (
     Odom,
     Scan,
     Scores,
+    SimTruth,
     Velocity,
 )
 
@@ -281,3 +282,140 @@ def test_scan_ranges_take_plus_infinity_and_nothing_else_out_of_range_on_either_
     for decode in (Scan.decode, Scan.decode_checked):
         with pytest.raises(MessageError, match=r"Scan\.ranges_m\[2\]"):
             decode(raw)
+
+
+# -- the rules at their boundaries, on both paths ------------------------------------------------------
+PI = math.pi
+SCAN = VALID["scan"]
+TRUTH = SimTruth(
+    frame_seq=1, frame_stamp_ns=1, time_s=1.0, x_m=0.0, y_m=0.0, yaw_rad=0.0, linear_mps=0.0, angular_radps=0.0,
+    path_m=0.0, collided=False, width=2000, height=500, labels=("table",), object_ids=(0,), scene_labels=("table",),
+    boxes_xyxy=((1.0, 2.0, 30.0, 40.0),), pixels=(100.0,), distances_m=(1.5,),
+)
+#: Every bounded float field, with its documented bounds written out (not read from the code under test):
+#: (message, field, lo, hi, other fields set so that only this one's bound decides).
+FLOAT_BOUNDS = [
+    ("scores", "sector_yaw_rad", -PI - 1e-6, PI + 1e-6, {}),
+    ("scores", "similarity", -1.0 - 1e-3, 1.0 + 1e-3, {}),
+    ("scores", "normalized", 0.0, 1.0 + 1e-6, {}),
+    ("scores", "compute_ms", 0.0, 1e7, {}),
+    ("detections", "scores", 0.0, 1.0, {}),
+    ("velocity", "linear_x_mps", -20.0, 20.0, {}),
+    ("velocity", "linear_y_mps", -20.0, 20.0, {}),
+    ("velocity", "angular_z_radps", -50.0, 50.0, {}),
+    ("velocity", "heading_rad", -PI - 1e-6, PI + 1e-6, {}),
+    ("scan", "angle_min_rad", -2 * PI, 2 * PI, {}),
+    ("scan", "angle_increment_rad", -PI, PI, {}),
+    ("scan", "range_min_m", 0.0, 1e4, {"range_max_m": 1e4}),
+    ("scan", "range_max_m", 0.0, 1e4, {"range_min_m": 0.0}),
+    ("scan", "ranges_m", 0.0, 1e5, {}),
+    ("scan", "sensor_x_m", -100.0, 100.0, {}),
+    ("scan", "sensor_y_m", -100.0, 100.0, {}),
+    ("scan", "sensor_yaw_rad", -2 * PI, 2 * PI, {}),
+    ("odom", "x_m", -1e12, 1e12, {}),
+    ("odom", "y_m", -1e12, 1e12, {}),
+    ("odom", "yaw_rad", -2 * PI, 2 * PI, {}),
+    ("odom", "linear_mps", -100.0, 100.0, {}),
+    ("odom", "angular_radps", -100.0, 100.0, {}),
+    ("truth", "time_s", 0.0, 1e9, {}),
+    ("truth", "x_m", -1e12, 1e12, {}),
+    ("truth", "y_m", -1e12, 1e12, {}),
+    ("truth", "yaw_rad", -2 * PI, 2 * PI, {}),
+    ("truth", "linear_mps", -100.0, 100.0, {}),
+    ("truth", "angular_radps", -100.0, 100.0, {}),
+    ("truth", "path_m", 0.0, 1e9, {}),
+    ("truth", "pixels", 0.0, 40_000_000.0, {}),
+    ("truth", "distances_m", 0.0, 1e6, {}),
+]
+
+
+def _with(msg, field: str, value: float, others: dict) -> bytes:
+    old = getattr(msg, field)
+    # a sequence keeps its length (the messages relate lengths); the bound goes in its last item
+    new = old[:-1] + (value,) if isinstance(old, tuple) else value
+    return payload(msg, **others, **{field: new})
+
+
+@pytest.mark.parametrize("name,field,lo,hi,others", FLOAT_BOUNDS, ids=[f"{m}.{f}" for m, f, *_ in FLOAT_BOUNDS])
+def test_float_bounds_hold_exactly_on_both_paths(monkeypatch, name, field, lo, hi, others):
+    """The bound itself is taken and the next float past it refused, by msgspec (``decode``) and by the checks.
+
+    The fuzz comparing the two paths almost never draws a value in a gap a loosened bound opens.
+    """
+    msg = {"truth": TRUTH}.get(name) or VALID[name]
+    cls = type(msg)
+    def last(m):
+        got = getattr(m, field)
+        return got[-1] if isinstance(got, tuple) else got
+
+    for value in (lo, hi):
+        raw = _with(msg, field, value, others)
+        assert last(cls.decode_checked(raw)) == value
+        with monkeypatch.context() as m:  # the boundary is msgspec's to take, not a fall-back to the checks
+            m.setattr(cls, "decode_checked", classmethod(lambda c, p: pytest.fail(f"msgspec refused {field}={value!r}")))
+            assert last(cls.decode(raw)) == value
+    for value in (math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf), lo - 1.0, hi * 2 + 1.0):
+        raw = _with(msg, field, value, others)
+        for decode in (cls.decode, cls.decode_checked):
+            with pytest.raises(MessageError, match=field):
+                decode(raw)
+
+
+def test_scores_need_as_many_normalized_values_as_sectors():
+    good = VALID["scores"]
+    for short in ((0.1, 1.0), (0.1, 1.0, 0.5, 0.5)):
+        with pytest.raises(MessageError, match="normalized: .* values for 3 sectors"):
+            dataclasses.replace(good, normalized=short)
+        raw = payload(good, normalized=list(short))
+        for decode in (Scores.decode, Scores.decode_checked):
+            with pytest.raises(MessageError, match="normalized"):
+                decode(raw)
+
+
+def test_a_scan_spans_at_most_one_turn():
+    def scan(rays: int, increment: float) -> bytes:
+        return payload(SCAN, angle_min_rad=-PI, angle_increment_rad=increment, ranges_m=[1.0] * rays)
+
+    full = scan(361, 2 * PI / 360)  # 2π exactly (a 360° lidar closing the circle)
+    assert Scan.decode(full) == Scan.decode_checked(full)
+    for rays, increment in ((361, (2 * PI + 2e-3) / 360), (541, 2 * PI / 360), (721, 2 * PI / 360)):
+        raw = scan(rays, increment)  # just over a turn, 1.5 turns, 2 turns
+        for decode in (Scan.decode, Scan.decode_checked):
+            with pytest.raises(MessageError, match="more than a turn"):
+                decode(raw)
+        with pytest.raises(MessageError, match="more than a turn"):
+            Scan(1, -PI, increment, 0.05, 25.0, (1.0,) * rays)
+
+
+def _frame_parts(frame: Frame) -> tuple[dict, bytes]:
+    good = bytes(frame.encode())
+    (header_len,) = struct.unpack_from("<I", good, 4)
+    return msgpack.unpackb(good[12 : 12 + header_len]), good[12 + header_len :]
+
+
+def _frame_payload(header: dict, pixels: bytes, offset_change: int = 0) -> bytes:
+    h = msgpack.packb(header, use_bin_type=True)
+    return FRAME_MAGIC + struct.pack("<II", len(h), 12 + len(h) + offset_change) + h + pixels
+
+
+def test_a_frame_header_must_state_exactly_the_pixel_bytes_it_carries():
+    header, pixels = _frame_parts(VALID["frame"])
+    assert Frame.decode(_frame_payload(header, pixels)) == VALID["frame"]
+    for size in (len(pixels) - 1, len(pixels) + 1, 0):
+        with pytest.raises(MessageError, match="header says"):
+            Frame.decode(_frame_payload({**header, "size": size}, pixels))
+    jpeg = Frame.from_image(IMG, seq=1, stamp_ns=1, encoding="jpeg")  # no pixel count to catch it otherwise
+    header, pixels = _frame_parts(jpeg)
+    with pytest.raises(MessageError, match="header says"):
+        Frame.decode(_frame_payload({**header, "size": len(pixels) - 10}, pixels))
+
+
+def test_a_frames_pixels_never_start_inside_its_header():
+    header, pixels = _frame_parts(VALID["frame"])
+    for back in (3, 30, 60, 75):  # pixels starting that many bytes early: in the header, then in the prefix
+        # a header that claims exactly the bytes from that offset on, as a raw frame of that size (one row)
+        claims = {**header, "size": len(pixels) + back, "width": (len(pixels) + back) // 3, "height": 1}
+        header_len = len(msgpack.packb(claims, use_bin_type=True))
+        assert back <= header_len + 12 and (back > header_len) == (back == 75)
+        with pytest.raises(MessageError, match="do not fit"):
+            Frame.decode(_frame_payload(claims, pixels, -back))

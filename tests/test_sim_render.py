@@ -233,3 +233,22 @@ def test_circular_runs_and_covering_arc():
     assert covering_arc([(8, 12)], 10) == (8, 12)
     assert covering_arc([(1, 2), (8, 9)], 10) == (8, 12)  # the short way, across the seam
     assert covering_arc([(1, 2), (4, 5)], 10) == (1, 5)
+
+
+def test_a_partition_wall_hides_what_stands_behind_it():
+    """Walls occlude boxes as boxes do: the room's notch (a partition, as in the advanced scene's kitchen) hides a box."""
+    notch = [[-3.0, -3.0], [0.95, -3.0], [0.95, 1.5], [1.05, 1.5], [1.05, -3.0], [3.0, -3.0], [3.0, 3.0], [-3.0, 3.0]]
+    doc = {
+        "room": notch,
+        "objects": [box("refrigerator", 2.0, 0.0, (0.3, 0.3, 1.8), BLUE)],  # 1 m beyond the partition, dead ahead
+        "robot": {"x": 0.0, "y": 0.0, "yaw": 0.0, "camera_height_m": CAMERA_M},
+    }
+    scene = parse_scene(json.dumps(doc), "partition.json", json_format=True)
+    rgb, truth = render_band(scene, (0.0, 0.0, 0.0))
+    assert truth.labels() == []
+    ahead = rgb[200:300, 990:1010].reshape(-1, 3).astype(int)  # where the fridge would show: the partition's wall
+    assert (np.abs(ahead - np.array(scene.wall_color)).max(axis=1) < 60).all()
+    assert not (ahead[:, 2] > ahead[:, 0] + 100).any()  # none of the fridge's blue
+    # from its side of the partition it is in plain view
+    _, beside = render_band(scene, (2.0, 1.5, -math.pi / 2))
+    assert beside.labels() == ["refrigerator"]

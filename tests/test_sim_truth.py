@@ -92,8 +92,13 @@ def test_detector_stand_in_boxes_and_seeded_noise(basic):
     src = LocalTruth()
     src.attach(band, truth)
     clean = OracleDetector(OracleDetectorConfig(), lvis_v1(), src).detect([band])[0]
-    assert list(clean.labels) == [o.label for o in truth.objects if o.pixels >= 100]
+    assert list(clean.labels) == [o.label for o in truth.objects]  # every object here shows 100 pixels or more
     assert np.allclose(clean.boxes_xyxy[0], truth.objects[0].box(truth.width))
+    # min_pixels at the second-smallest object's count: it is detected (not fewer), the smallest is not
+    smallest, bound = sorted(o.pixels for o in truth.objects)[:2]
+    assert smallest < bound
+    picky = OracleDetector(OracleDetectorConfig(min_pixels=bound), lvis_v1(), src).detect([band])[0]
+    assert list(picky.labels) == [o.label for o in truth.objects if o.pixels != smallest]
     noisy_cfg = OracleDetectorConfig(miss_rate=0.3, wrong_label_rate=0.3, flicker_rate=0.3, seed=5)
     a = OracleDetector(noisy_cfg, lvis_v1(), src)
     b = OracleDetector(noisy_cfg, lvis_v1(), src)
@@ -103,6 +108,59 @@ def test_detector_stand_in_boxes_and_seeded_noise(basic):
     assert any(r != clean.labels for r in runs_a) and any(len(r) < len(clean.labels) for r in runs_a)
     with pytest.raises(RuntimeError, match="no ground truth"):
         a.detect([band.copy()])
+
+
+def test_detector_stand_in_flicker_flips_every_object_and_reseed_restores_them(basic):
+    """flicker_rate 1: every object's detected/missed state flips every frame, so frames alternate none / all."""
+    band, truth = render_band(basic, (0.0, 0.0, 0.0))
+    src = LocalTruth()
+    src.attach(band, truth)
+    every = [o.label for o in truth.objects]
+    detector = OracleDetector(OracleDetectorConfig(flicker_rate=1.0), lvis_v1(), src)
+    assert [list(detector.detect([band])[0].labels) for _ in range(4)] == [[], every, [], every]
+    detector.detect([band])  # off again ...
+    detector.reseed(0)  # ... until a new trial: every object detected again, then the flips start over
+    assert list(detector.detect([band])[0].labels) == []
+
+
+def test_clip_stand_in_names_only_objects_with_min_pixels_in_the_sector(basic, encoder):
+    band, truth = render_band(basic, (0.0, 0.0, 0.0))
+    src = LocalTruth()
+    src.attach(band, truth)
+    default = OracleClip(OracleClipConfig(), encoder, src, n_split=8, overlap=0.25).descriptions(truth)
+    assert default == describe_sectors(truth, 8, 0.25, min_pixels=150) and "microwave oven" in " ".join(default)
+    blind = OracleClip(OracleClipConfig(min_pixels=10**7), encoder, src, n_split=8, overlap=0.25).descriptions(truth)
+    assert set(blind) == {"wall", "kitchen"}  # regions still named, no object large enough
+    # just above all the microwave shows (less inside any one sector): it is no longer named anywhere
+    oven = next(o for o in truth.objects if o.label == "microwave oven")
+    above = OracleClipConfig(min_pixels=int(oven.pixels) + 1)
+    mid = OracleClip(above, encoder, src, n_split=8, overlap=0.25).descriptions(truth)
+    assert "microwave oven" not in " ".join(mid) and "refrigerator" in " ".join(mid)
+
+
+def test_clip_stand_in_noise_is_seeded_and_reseed_restarts_it(basic, encoder):
+    band, truth = render_band(basic, (0.0, 0.0, 0.0))
+    src = LocalTruth()
+    src.attach(band, truth)
+
+    def model(seed: int) -> OracleClip:
+        m = OracleClip(OracleClipConfig(noise_std=0.05, seed=seed), encoder, src, n_split=8, overlap=0.25)
+        m.prepare("Go to the kitchen")
+        return m
+
+    def three(m: OracleClip) -> list[list[float]]:
+        return [m.score([band])[0].similarity.tolist() for _ in range(3)]
+
+    clean = OracleClip(OracleClipConfig(), encoder, src, n_split=8, overlap=0.25)
+    clean.prepare("Go to the kitchen")
+    a = model(5)
+    first = three(a)
+    assert first == three(model(5)) and first != three(model(6))  # the config's seed
+    assert len({tuple(s) for s in first}) == 3 and first[0] != clean.score([band])[0].similarity.tolist()
+    a.reseed(5)  # a new trial with the same seed: the same noise again
+    assert three(a) == first
+    a.reseed(6)
+    assert three(a) == three(model(6))
 
 
 def test_frame_of_finds_the_band_of_the_model_call_in_progress():

@@ -62,7 +62,7 @@ from services.clip.weights import ModelLoadError, WeightsSource
 log = logging.getLogger("clip.onnx")
 
 #: Bumped whenever what is exported changes (input layout, outputs, quantisation), so older caches are redone.
-FORMAT = 1
+FORMAT = 2
 OPSET = 17
 #: ONNX Runtime fp32 must reproduce torch fp32 at least this closely on the probe crops (min cosine).
 FP32_MIN_COSINE = 0.99999
@@ -298,12 +298,20 @@ def quantize_int8(source: Path, path: Path) -> None:
     quantisation covers ``nn.Linear`` only): ONNX Runtime's ConvInteger took a
     third of ViT-B-32's int8 time here (34 of 102 ms for 8 crops) for 1 % of
     its multiply-adds.
+
+    Weights use 7 bits (``reduce_range``): on an x86 CPU without VNNI
+    instructions (AVX2 only) the u8 x s8 products saturate in 16-bit sums, and
+    full-range weights fell to a cosine of 0.9934 to fp32 on the tiny test
+    model (0.9997 with the reduced range; measured on an AMD EPYC with AVX2
+    only). On VNNI CPUs the reduced range costs next to nothing.
     """
     _import_onnxruntime()
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with _quiet_exporters():
-        quantize_dynamic(str(source), str(path), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+        quantize_dynamic(
+            str(source), str(path), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"], reduce_range=True
+        )
 
 
 class OnnxImageEncoder:

@@ -78,6 +78,11 @@ class _Smoother:
         return self._avg
 
 
+def _same_sectors(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Whether two scorers' sectors are the same (count first: 8 and 6 do not even compare element-wise)."""
+    return len(a) == len(b) and bool(np.allclose(a, b, atol=1e-6))
+
+
 class ReflexController:
     def __init__(self, params: ControlParams) -> None:
         self.p = params
@@ -136,7 +141,7 @@ class ReflexController:
             label = f"all:{used[0]}"
             missing = "detic" if used[0] == "clip" else "clip"
             note = f"{missing} stale, falling back to {used[0]}"
-        if len(used) == 2 and not np.allclose(fresh["clip"].sector_yaw_rad, fresh["detic"].sector_yaw_rad, atol=1e-6):
+        if len(used) == 2 and not _same_sectors(fresh["clip"].sector_yaw_rad, fresh["detic"].sector_yaw_rad):
             return stop("stale", mode, note="clip and detic sectors differ (check n_split): not fusing")
         a = {m: self._smooth[m](fresh[m]) for m in used}
         effective = "all" if len(used) == 2 else used[0]
