@@ -8,9 +8,12 @@ traceback, never a page of usage. ``--version`` works on every command.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from dataclasses import dataclass
 from importlib import metadata
+from pathlib import Path
 from typing import Callable, NoReturn, Sequence
 
 #: Exit status of a usage error (argparse's, and every reflexnav command's).
@@ -44,6 +47,52 @@ def usage_error(prog: str, message: str) -> NoReturn:
     line = " ".join(message.split())
     print(f"{prog}: {line}", file=sys.stderr)
     raise SystemExit(EXIT_USAGE)
+
+
+def output_problem(path: Path, *, folder: bool = False) -> str | None:
+    """Why a command could not write its output at ``path``, or None when it can.
+
+    Asked before the command runs, so that a run never ends in a traceback
+    over its output (``--out /proc/x``, ``--out /dev/full``). A file: its
+    folder must exist and take a new file (a probe file is created there and
+    removed), and a file already there must be a regular, writable one (a
+    device is refused). With ``folder``: a folder that may not exist yet;
+    its nearest existing ancestor must take a new file. Nothing is left
+    behind either way.
+    """
+    path = Path(path)
+    if folder:
+        if path.exists() and not path.is_dir():
+            return "not a folder"
+        where = path
+        while not where.exists() and where != where.parent:
+            where = where.parent
+        if not where.is_dir():
+            return f"{where} is not a folder"
+    else:
+        if path.is_dir():
+            return "a folder, not a file"
+        where = path.parent
+        if not where.is_dir():
+            return f"no folder {where}"
+        if path.exists() and not path.is_file():
+            return "not a regular file"
+    try:
+        with tempfile.NamedTemporaryFile(dir=where, prefix=".reflexnav-probe-") as probe:
+            probe.write(b"\0")
+            probe.flush()
+    except OSError as exc:
+        return f"cannot write in {where} ({exc.strerror or type(exc).__name__})"
+    if not folder and path.exists() and not os.access(path, os.W_OK):
+        return "not writable"
+    return None
+
+
+def check_output(prog: str, flag: str, path: Path, *, folder: bool = False) -> None:
+    """:func:`usage_error` naming ``flag`` and ``path`` unless the output can be written there."""
+    problem = output_problem(path, folder=folder)
+    if problem:
+        usage_error(prog, f"{flag} {path}: {problem}")
 
 
 class Parser(argparse.ArgumentParser):

@@ -85,6 +85,8 @@ def test_services_do_not_import_each_other_except_through_shared_pieces():
         "services.detic": {"services.sim", "services.clip"},
         # The viewer draws the simulated room from the scene file.
         "services.view": {"services.sim"},
+        # A replay leaves the robot's command keys out, named as the base names them (its ROS topics and keys).
+        "services.recorder": {"services.base"},
     }
     wrong = set()
     for m, deps in graph().items():

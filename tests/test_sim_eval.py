@@ -42,7 +42,7 @@ def run_eval(capsys, *args: str) -> tuple[int, str]:
     "args, field",
     [
         (["--scene", "nowhere"], "--scene: nowhere"),
-        (["--modes", "all,walk"], "--modes: walk"),
+        (["--fusion-mode", "all,walk"], "--fusion-mode: walk"),
         (["--n-split", "4,zero"], "--n-split"),
         (["--tasks", "9"], "--tasks"),
         (["--args", "camera=--x"], "--args: unknown service"),
@@ -61,7 +61,7 @@ def test_eval_mistakes_are_one_line_and_status_2(capsys, args, field):
 @pytest.mark.slow
 def test_eval_writes_results_json_markdown_and_plots(capsys, tmp_path):
     code, out = run_eval(
-        capsys, "--scene", "basic", "--modes", "all,detic", "--trials", "1", "--tasks", "2", "--out", str(tmp_path)
+        capsys, "--scene", "basic", "--fusion-mode", "all,detic", "--trials", "1", "--tasks", "2", "--out", str(tmp_path)
     )
     assert code == 0, out
     data = json.loads((tmp_path / "results.json").read_text())
@@ -83,7 +83,7 @@ def test_eval_sweep_writes_one_set_per_setting_and_a_comparison(capsys, tmp_path
         capsys,
         "--scene",
         "basic",
-        "--modes",
+        "--fusion-mode",
         "detic",
         "--trials",
         "1",
@@ -122,7 +122,7 @@ def test_sector_profile_prints_mean_a_per_sector_at_n_split_4(capsys, tmp_path):
 @pytest.mark.zenoh
 def test_in_process_and_realtime_agree_on_a_short_experiment(capsys, tmp_path):
     """The same experiment both ways: every service as its own process over zenoh, and in one process."""
-    common = ["--scene", "basic", "--modes", "all", "--trials", "1", "--tasks", "2,3"]
+    common = ["--scene", "basic", "--fusion-mode", "all", "--trials", "1", "--tasks", "2,3"]
     code, out = run_eval(capsys, *common, "--out", str(tmp_path / "fast"))
     assert code == 0, out
     code, out = run_eval(
@@ -186,7 +186,7 @@ def test_demo_headless_on_the_shipped_scene(tmp_path):
     assert lines[0].startswith("demo: perception: the simulation stand-ins") and "HF_HUB_OFFLINE" in lines[0]
     last = lines[-1]
     # Blocked in front of the kitchen the robot may keep turning toward its best direction (rotation stays allowed
-    # while blocked) and so never count as at rest: then the run ends at --timeout-s, turning in place. Where it
+    # while blocked) and so never count as at rest: then the run ends at --time-limit-s, turning in place. Where it
     # stops depends on the machine's load (the fast, deterministic runs in test_sim_closed_loop judge the method).
     assert last.startswith("demo: 'Go to the kitchen': stopped at (") or (
         last.startswith("demo: 'Go to the kitchen': at (") and "m, turning in place, when time ran out" in last
@@ -225,7 +225,7 @@ def test_eval_runs_the_real_model_code_on_rendered_bands(capsys, tmp_path, tiny_
     clip = f"clip=--clip-model {tiny_clip.name} --clip-model-config {tiny_clip.config} --clip-pretrained {tiny_clip.checkpoint}"
     code, out = run_eval(
         capsys, "--scene", "basic", "--perception", "models", "--args", clip, "--args", f"detic=--owlvit-model {tiny_owlvit}",
-        "--modes", "all", "--trials", "1", "--tasks", "2", "--max-time-s", "2", "--out", str(tmp_path),
+        "--fusion-mode", "all", "--trials", "1", "--tasks", "2", "--time-limit-s", "2", "--out", str(tmp_path),
     )  # fmt: skip
     assert code == 0, out
     (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]

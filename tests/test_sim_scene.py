@@ -5,12 +5,16 @@ from __future__ import annotations
 import copy
 import json
 import math
+import time
 
 import numpy as np
 import pytest
 
 from services.sim.render import render_band
-from services.sim.scene import SceneError, load_scene, parse_scene, shipped_scenes, vocab_name
+from services.sim.scene import (
+    MAX_CORNERS, MAX_DEPTH, MAX_ITEMS, MAX_OBJECTS, MAX_SCENE_BYTES, QUOTE_CHARS, SceneError, load_scene, parse_scene,
+    shipped_scenes, vocab_name,
+)  # fmt: skip
 
 
 def base_doc() -> dict:
@@ -171,6 +175,94 @@ def test_yaml_and_json_files_load_alike(tmp_path):
     a, b = load_scene(tmp_path / "s.json"), load_scene(tmp_path / "s.yaml")
     assert a.objects[0].yaw == b.objects[0].yaw == 0.1
     assert np.array_equal(a.room, b.room) and a.tasks == b.tasks and a.source.endswith("s.json")
+
+
+# -- limits: no file makes loading slow, deep or huge ---------------------------------------------------------
+
+
+def refused_quickly(text: str, file: str, problem: str, *, json_format: bool = False) -> str:
+    """The one line a document is refused with, within a second, short whatever the document holds."""
+    t0 = time.monotonic()
+    with pytest.raises(SceneError) as info:
+        parse_scene(text, file, json_format=json_format)
+    message = str(info.value)
+    assert time.monotonic() - t0 < 1.0, message
+    assert "\n" not in message and len(message) < 300, message
+    assert message.startswith(f"{file}: ") and problem in message, message
+    return message
+
+
+SMALL_ROOM = "room: [[-2, -1.5], [2, -1.5], [2, 1.5], [-2, 1.5]]\nrobot: {x: 0, y: 0}\n"
+
+
+def test_a_key_that_is_not_a_plain_value_is_refused():
+    """``? [1, 2]`` made PyYAML's mapping a TypeError traceback: unhashable."""
+    refused_quickly("? [1, 2]\n: 3\n" + SMALL_ROOM, "key.yaml", "a key must be a plain value, not a list")
+    refused_quickly("? {a: 1}\n: 3\n" + SMALL_ROOM, "key.yaml", "not a dict")
+
+
+def test_yaml_anchors_and_aliases_are_refused():
+    """A billion laughs: 500 bytes of aliases quoted whole in a message was a MemoryError after 39 s."""
+    levels = "abcdefghij"
+    parts = ["&a [lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    parts += [f"&{c} [" + ", ".join([f"*{p}"] * 9) + "]" for p, c in zip(levels, levels[1:])]
+    refused_quickly(SMALL_ROOM + "name: [" + ", ".join(parts) + "]\n", "laughs.yaml", "anchors and aliases")
+    refused_quickly(SMALL_ROOM + "tasks: [{instruction: go, target: &t [0, 0]}, {instruction: stay, target: *t}]\n",
+                    "alias.yaml", "anchors and aliases")  # fmt: skip
+
+
+@pytest.mark.parametrize("depth", [MAX_DEPTH + 1, 30_000])
+def test_nesting_is_bounded_before_it_recurses(depth):
+    """100 000 levels was a RecursionError traceback in both parsers; the depth is counted before recursing."""
+    refused_quickly("room: " + "[" * depth + "]" * depth + "\n", "deep.yaml", f"nested deeper than {MAX_DEPTH} levels")
+    refused_quickly('{"room": ' + "[" * depth + "]" * depth + "}", "deep.json", f"nested deeper than {MAX_DEPTH} levels",
+                    json_format=True)  # fmt: skip
+    block = "room:\n" + "".join("  " * i + "-\n" for i in range(1, min(depth, 200)))  # indentation: 40 kB at most
+    refused_quickly(block, "block.yaml", f"nested deeper than {MAX_DEPTH} levels")
+
+
+def test_the_file_size_is_capped_and_read_bounded(tmp_path):
+    """A 9.4 MB scene of 140 000 objects was still parsing after 120 s."""
+    big = SMALL_ROOM + "# " + "x" * MAX_SCENE_BYTES + "\n"
+    refused_quickly(big, "big.yaml", f"larger than {MAX_SCENE_BYTES // 1024} KiB")
+    path = tmp_path / "big.json"
+    path.write_text(json.dumps({**base_doc(), "name": "x" * (10 * MAX_SCENE_BYTES)}))
+    with pytest.raises(SceneError, match="larger than 64 KiB"):
+        load_scene(path)
+    with pytest.raises(SceneError, match="larger than 64 KiB"):  # never read whole: it has no end
+        load_scene("/dev/zero")
+
+
+def test_the_counts_of_objects_regions_tasks_and_corners_are_capped():
+    doc = base_doc()
+    doc["objects"] = [{"label": "chair", "center": [-1.9 + 0.03 * i, -1.4], "size": [0.01, 0.01, 0.5]} for i in range(MAX_OBJECTS + 1)]
+    refused_quickly(json.dumps(doc), "crowd.json", f"objects: {MAX_OBJECTS + 1} entries; a scene has at most {MAX_OBJECTS}", json_format=True)
+    doc = base_doc()
+    doc["tasks"] = doc["tasks"] * (MAX_ITEMS + 1)
+    refused_quickly(json.dumps(doc), "tasks.json", f"tasks: {MAX_ITEMS + 1} entries", json_format=True)
+    doc = base_doc()
+    n = MAX_CORNERS + 1
+    doc["room"] = [[2 * math.cos(2 * math.pi * k / n), 1.5 * math.sin(2 * math.pi * k / n)] for k in range(n)]
+    refused_quickly(json.dumps(doc), "room.json", f"room: {n} corners; a polygon has at most {MAX_CORNERS}", json_format=True)
+    doc = base_doc()
+    doc["objects"] = doc["objects"] * 0 + [{"label": "chair", "center": [-1.9 + 0.03 * i, -1.4], "size": [0.01, 0.01, 0.5]}
+                                           for i in range(MAX_OBJECTS)]  # fmt: skip
+    assert len(load_doc(doc).objects) == MAX_OBJECTS  # the most is allowed
+
+
+def test_quoted_values_are_cut_short():
+    doc = base_doc()
+    doc["objects"][0]["label"] = "x" * 5000
+    message = refused_quickly(json.dumps(doc), "long.json", "is not an LVIS v1 name", json_format=True)
+    assert "x" * (QUOTE_CHARS + 1) not in message
+    doc = base_doc()
+    doc["name"] = [[1] * 50] * 50
+    refused_quickly(json.dumps(doc), "list.json", "name: expected a string, got list", json_format=True)
+    doc = base_doc()
+    doc["y" * 5000] = 1
+    message = refused_quickly(json.dumps(doc), "key.json", "unknown field", json_format=True)
+    assert "y" * (QUOTE_CHARS + 1) not in message
+    refused_quickly(SMALL_ROOM.replace("x: 0", "x: " + "9" * 400), "huge.yaml", "robot.x: must be finite")
 
 
 def test_unknown_scene_name_lists_the_shipped_ones():

@@ -1,4 +1,4 @@
-"""reflexnav view --headless --save: a file Rerun itself loads back, with the entities a run gives."""
+"""reflexnav view --headless --out: a file Rerun itself loads back, with the entities a run gives."""
 
 from __future__ import annotations
 
@@ -34,23 +34,28 @@ async def test_view_headless_saves_a_recording_rerun_loads(tmp_path):
     yaws = tuple(sector_yaws(8).tolist())
     async with router_bus(port) as bus:
         proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "common.cli", "view", "--headless", "--save", str(out), "--scene", "basic",
+            sys.executable, "-m", "common.cli", "view", "--headless", "--out", str(out), "--scene", "basic",
             "--duration-s", "4", "--connect", endpoint(port),
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
         )  # fmt: skip
-        await asyncio.sleep(1.5)  # the viewer's session is up
+        keys = bus.keys
+        pubs = {k: bus.publisher(k) for k in (keys.cmd_instruction, keys.frames_equirect, keys.scores_clip, keys.scores_detic,
+                                              keys.detections_detic, keys.cmd_velocity, "sim/truth")}  # fmt: skip
+        # the viewer's subscriptions have reached the router: what is published from now on reaches it
+        matched = await asyncio.gather(*(pub.wait_matched(60.0) for pub in pubs.values()))
+        assert all(matched), [k for k, m in zip(pubs, matched) if not m]
         image = np.random.default_rng(0).integers(0, 255, (500, 2000, 3), dtype=np.uint8)
-        bus.put(bus.keys.cmd_instruction, Instruction(1, "Go to the kitchen", time.time_ns()))
+        pubs[keys.cmd_instruction].put(Instruction(1, "Go to the kitchen", time.time_ns()))
         for i in range(10):
             now = time.time_ns()
             a = tuple(1.0 if j == 3 else 0.1 for j in range(8))
-            bus.put(bus.keys.frames_equirect, Frame.from_image(image, seq=i, stamp_ns=now))
-            bus.put(bus.keys.scores_clip, Scores("m", i, now, now, 1, yaws, (0.2,) * 8, a))
-            bus.put(bus.keys.scores_detic, Scores("m", i, now, now, 1, yaws, (0.2,) * 8, a))
-            bus.put(bus.keys.detections_detic, Detections(i, now, ("microwave oven",), ((800.0, 100.0, 900.0, 300.0),), (0.9,)))
-            bus.put(bus.keys.cmd_velocity, Velocity(now, 0.3, 0.0, 0.2, math.pi / 8, "all", "track", i))
-            bus.put("sim/truth", SimTruth(i, now, 0.1 * i, 0.05 * i, 0.0, 0.0, 0.3, 0.0, 0.05 * i, False, 2000, 500))
-            await asyncio.sleep(0.1)
+            pubs[keys.frames_equirect].put(Frame.from_image(image, seq=i, stamp_ns=now))
+            pubs[keys.scores_clip].put(Scores("m", i, now, now, 1, yaws, (0.2,) * 8, a))
+            pubs[keys.scores_detic].put(Scores("m", i, now, now, 1, yaws, (0.2,) * 8, a))
+            pubs[keys.detections_detic].put(Detections(i, now, ("microwave oven",), ((800.0, 100.0, 900.0, 300.0),), (0.9,)))
+            pubs[keys.cmd_velocity].put(Velocity(now, 0.3, 0.0, 0.2, math.pi / 8, "all", "track", i))
+            pubs["sim/truth"].put(SimTruth(i, now, 0.1 * i, 0.05 * i, 0.0, 0.0, 0.3, 0.0, 0.05 * i, False, 2000, 500))
+            await asyncio.sleep(0.1)  # a camera's pace, not a wait on anything
         stdout, stderr = await asyncio.wait_for(proc.communicate(), 60.0)
     assert proc.returncode == 0, stderr.decode()
     assert out.stat().st_size > 0

@@ -13,12 +13,20 @@ Channels: the topic is the concrete zenoh key. Schemas, by key:
 
 ``log_time`` is when the recorder received the message, ``publish_time``
 the message's own ``stamp_ns`` when it has one.
+
+What a replay must not do with a file (``reflexnav replay``): publish on a
+channel whose topic is not one concrete key (:func:`key_refusal`: a
+wildcard would reach every subscriber it matches, the robot's command keys
+among them; an empty topic is no key at all), publish the robot's command
+keys by default (:func:`is_control`), restamp an e-stop release
+(:func:`restamp`), or play a file whose CRCs fail (:func:`verify`).
 """
 
 from __future__ import annotations
 
 import functools
 import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
@@ -27,9 +35,19 @@ import msgpack
 
 from common import keys as _keys
 from common.messages import FRAME_MAGIC, FRAME_PREFIX, MESSAGE_FOR_KEY, MessageError, peek_header, split_frame
+from services.base.configuration_links import RosTopicsConfig
+from services.base.ros import TWIST, Ros2Codec, ros1_type_name
 
 PROFILE = "reflexnav"
 _ROS1_KEY = re.compile(r"^([0-9a-f]+)/([0-9a-f]{32})/(.+)$")
+
+
+#: The reflexnav keys that command the robot, under any namespace.
+CONTROL_NAMES = (_keys.CMD_VELOCITY, _keys.CMD_ESTOP, _keys.CMD_INSTRUCTION)
+
+
+class CorruptRecording(ValueError):
+    """A recording whose CRCs fail, or that does not parse as MCAP; the message says where."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +78,48 @@ def ros1_type(key: str) -> str | None:
     except ValueError:
         return None
     return name if re.fullmatch(r"[A-Za-z_]\w*/[A-Za-z_]\w*", name) else None
+
+
+def is_control(key: str) -> bool:
+    """Whether concrete ``key`` commands the robot, as the base and the bridges name those keys.
+
+    ``cmd/velocity``, ``cmd/estop`` and ``cmd/instruction`` under any
+    namespace; a ``geometry_msgs/Twist`` on zenoh-bridge-ros1's keys
+    (``{hex}/{md5}/cmd_vel``, with or without a namespace chunk, whatever
+    the topic: a Twist is a velocity command); and the ROS 2 bridge's
+    ``cmd_vel`` (``[<ns>/]cmd_vel``, the base's default topic).
+    """
+    if any(key == name or key.endswith("/" + name) for name in CONTROL_NAMES):
+        return True
+    if ros1_type(key) == ros1_type_name(TWIST):
+        return True
+    return _keys.key_matches(Ros2Codec.topic_key(RosTopicsConfig().cmd_vel_topic, "**"), key)
+
+
+def key_refusal(topic: str) -> str | None:
+    """Why a channel's topic cannot be replayed as a key, or None when it is one concrete zenoh key.
+
+    A wildcard (``*``, ``**``, ``$*`` in a chunk) published on would reach
+    every subscriber it matches (``**``: the e-stop, the velocity commands
+    and the scans alike); an empty topic, or one zenoh refuses, is no key.
+    """
+    import zenoh
+
+    from common.zconfig import zenoh_reason
+
+    if not topic:
+        return "an empty topic is not a key"
+    try:
+        zenoh.KeyExpr(topic)
+    except zenoh.ZError as exc:
+        return f"not a zenoh key ({_cut(zenoh_reason(exc))})"
+    if not _keys.is_concrete(topic):
+        return "a wildcard, not one key: published, it would reach every key it matches (the robot's commands among them)"
+    return None
+
+
+def _cut(text: str, most: int = 120) -> str:
+    return text if len(text) <= most else text[: most - 1] + "…"
 
 
 class McapRecorder:
@@ -115,7 +175,7 @@ def read(path: str | Path, keys: str | None = None) -> Iterator[Recorded]:
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
-        reader = make_reader(f)
+        reader = make_reader(f, validate_crcs=True)
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
             if keys is None or _keys.key_matches(keys, channel.topic):
                 yield Recorded(channel.topic, message.log_time, bytes(message.data))
@@ -135,6 +195,47 @@ def summary(path: str | Path) -> dict[str, tuple[str, int]]:
         schema = stats.schemas.get(channel.schema_id)
         out[channel.topic] = (schema.name if schema else "", counts.get(cid, 0))
     return out
+
+
+def verify(path: str | Path) -> bool:
+    """Check every CRC the recording carries; returns whether its messages are covered by one.
+
+    Chunk CRCs (what ``reflexnav record`` writes), the data section's CRC and
+    the summary's, where the file has them; raises :class:`CorruptRecording`
+    when one fails or a record does not parse. False: the file carries no CRC
+    over its messages (a writer with CRCs off), so corruption there cannot be
+    detected.
+    """
+    import zlib
+
+    from mcap.exceptions import McapError
+    from mcap.records import Chunk, DataEnd, Footer, Message
+    from mcap.stream_reader import StreamReader, get_chunk_data_stream
+
+    path = Path(path)
+    size = path.stat().st_size
+    covered, bare, data_crc, footer = True, False, 0, None
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=size).records:
+                if isinstance(record, Chunk):
+                    covered &= record.uncompressed_crc != 0
+                    get_chunk_data_stream(record, validate_crc=True)
+                elif isinstance(record, Message):
+                    bare = True
+                elif isinstance(record, DataEnd):
+                    data_crc = record.data_section_crc
+                elif isinstance(record, Footer):
+                    footer = record
+        except (McapError, ValueError, EOFError, struct.error, MemoryError) as exc:
+            raise CorruptRecording(_cut(str(exc) or type(exc).__name__)) from None
+        if footer is not None and footer.summary_crc and footer.summary_start:
+            # the summary's CRC covers it up to the footer's own CRC field (the last 4 bytes before the magic)
+            f.seek(footer.summary_start)
+            summary_bytes = f.read(size - 8 - 4 - footer.summary_start)
+            if zlib.crc32(summary_bytes) != footer.summary_crc:
+                raise CorruptRecording("crc validation failed in the summary section")
+    return data_crc != 0 or (covered and not bare)
 
 
 def _ros1_definition(ros_type: str) -> bytes:
@@ -161,8 +262,12 @@ def restamp(key: str, payload: bytes, shift: Callable[[int], int]) -> bytes:
     header is rewritten); a reflexnav msgpack message keeps every other field;
     anything else (the ROS bridges' messages) is returned as it is. A stamp of
     0 (unset) stays 0; a payload that does not parse is returned as it is.
+
+    An e-stop release (``cmd/estop`` with ``engaged`` false) is never
+    restamped: made fresh, an hour-old release would count as a new one and
+    lift a latch engaged since; with its recorded stamp its receivers refuse it.
     """
-    if message_type(key) is None:
+    if message_type(key) is None or is_estop_release(key, payload):
         return payload
     if bytes(payload[:4]) == FRAME_MAGIC:
         try:
@@ -192,3 +297,11 @@ def _shift_map(obj: dict, shift: Callable[[int], int]) -> None:
     for name, value in obj.items():
         if isinstance(name, str) and name.endswith("stamp_ns") and isinstance(value, int) and value > 0:
             obj[name] = max(0, int(shift(value)))
+
+
+def is_estop_release(key: str, payload: bytes) -> bool:
+    """Whether ``payload`` on ``key`` is an e-stop that does not plainly engage (a release, or unreadable)."""
+    if message_type(key) != "EStop":
+        return False
+    header = peek_header(payload)
+    return not (header and header.get("engaged") is True)

@@ -9,7 +9,7 @@ keys of the Fetch's ROS 1 bridge) and clip, detic, fusion and base
 (``--base ros1``), each its own process, as zenoh clients of a router this
 command holds on ``--listen`` (``tcp/127.0.0.1:7447``). The scorers warm up
 with the e-stop engaged, then the instruction is given and the robot drives
-until it has not moved for 2 s, collides, or ``--timeout-s`` passes. Each
+until it has not moved for 2 s, collides, or ``--time-limit-s`` passes. Each
 instruction ends with one line: where the robot stopped, how far from the
 target, after how long, whether it collided (or, when time ran out with
 the robot blocked and still turning toward its best direction, that it was
@@ -44,14 +44,13 @@ import logging
 import math
 import os
 import signal
-import socket
 import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
-from urllib.parse import urlparse
 
-from common.cliparse import Command, Parser, usage_error
+from common.cliparse import Command, Parser, check_output, usage_error
+from common.hub import hub_reachable, offline_env
 from common.launcher import DEFAULT_LISTEN, LaunchPlan, RouterUnavailable, parse_extra_args
 from common.settings import SettingsError
 from common.zconfig import BusConfigError, check_endpoint
@@ -66,17 +65,9 @@ DEFAULT_OUT = "demo-out"
 STARTUP_S = {"oracle": 120.0, "models": 900.0}
 #: open_clip's hub repository of the default CLIP (ViT-B-32, openai), so the cache check needs no torch import.
 OPENAI_B32_REPO = "timm/vit_base_patch32_clip_224.openai"
-HUB_PROBE_S = 2.0
 
 
 # -- which perception -------------------------------------------------------------------------
-
-
-def _offline_env() -> bool:
-    return any(
-        os.environ.get(v, "").strip().lower() in ("1", "true", "yes", "on")
-        for v in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
-    )
 
 
 def _cached(repo: str) -> bool:
@@ -133,17 +124,6 @@ def _open_clip_repo(model: str, tag: str) -> str:
         return ""
 
 
-def hub_reachable(timeout_s: float = HUB_PROBE_S) -> bool:
-    """One TCP connection attempt to the Hugging Face hub (``HF_ENDPOINT``), at most ``timeout_s``."""
-    url = urlparse(os.environ.get("HF_ENDPOINT", "https://huggingface.co"))
-    host, port = url.hostname or "huggingface.co", url.port or (443 if url.scheme != "http" else 80)
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return True
-    except OSError:
-        return False
-
-
 def choose_perception(asked: str, models_setup: Setup) -> tuple[str, str]:
     """``oracle`` or ``models`` for ``--perception asked``, and the one line that says why."""
     if asked == "oracle":
@@ -157,7 +137,7 @@ def choose_perception(asked: str, models_setup: Setup) -> tuple[str, str]:
     if not missing:
         return "models", "perception: the real models: their weights are on this machine"
     what = ", ".join(missing)
-    if _offline_env():
+    if offline_env():
         return (
             "oracle",
             f"perception: the simulation stand-ins: {what} not on this machine and HF_HUB_OFFLINE is set (--perception models to insist)",
@@ -271,7 +251,7 @@ class DemoView:
     def __init__(self, scene: str, endpoint: str, save: Path | None, log_path: Path) -> None:
         self.cmd = [sys.executable, "-m", "common.cli", "view", "--scene", scene, "--connect", endpoint]
         if save is not None:
-            self.cmd += ["--save", str(save)]
+            self.cmd += ["--out", str(save)]
         self.save = save
         self.log_path = log_path
         self.proc: asyncio.subprocess.Process | None = None
@@ -384,10 +364,10 @@ def build_parser(prog: str) -> Parser:
                    help=f"what to say (default: {DEFAULT_INSTRUCTION!r}; on a sequence scene, its instructions in turn)")  # fmt: skip
     p.add_argument("--perception", choices=("auto", "oracle", "models"), default="auto",
                    help="auto (default): the real models when their weights are present or downloadable, else the stand-ins")  # fmt: skip
-    p.add_argument("--mode", choices=MODES, default="all", help="fusion mode (default: all)")
+    p.add_argument("--fusion-mode", choices=MODES, default="all", help="fusion mode (default: all)")
     p.add_argument("--headless", action="store_true", help="no viewer window: save the Rerun view to DIR/demo.rrd (the PNG is written either way)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"where trajectory.png and the logs go (default: {DEFAULT_OUT})")
-    p.add_argument("--timeout-s", type=float, default=60.0, help="longest drive per instruction, s (default: 60)")
+    p.add_argument("--time-limit-s", type=float, default=60.0, help="longest drive per instruction, s (default: 60)")
     p.add_argument("--listen", default=DEFAULT_LISTEN, help=f"the router's endpoint (default: {DEFAULT_LISTEN})")
     p.add_argument("--args", action="append", default=[], metavar="SERVICE=ARGS",
                    help="extra flags for one service (sim, clip, detic, fusion, base), e.g. clip='--clip-pretrained DIR'")  # fmt: skip
@@ -405,8 +385,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
         unknown = set(extra) - {"sim", "clip", "detic", "fusion", "base"}
         if unknown:
             raise ValueError(f"--args: unknown service(s) {', '.join(sorted(unknown))}")
-        if not a.timeout_s > 0:
-            raise ValueError(f"--timeout-s: {a.timeout_s} is not positive")
+        if not a.time_limit_s > 0:
+            raise ValueError(f"--time-limit-s: {a.time_limit_s} is not positive")
         models_setup = system_setup(a.scene, perception="models", extra=extra)
         models_setup.check()
         system_setup(a.scene, perception="oracle", extra=extra).check()
@@ -414,6 +394,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
         usage_error(prog, f"--scene: {exc}")
     except (ValueError, BusConfigError, SettingsError) as exc:
         usage_error(prog, str(exc))
+    check_output(prog, "--out", Path(a.out), folder=True)  # before the run, not after it
     setup_logging("WARNING", "text")
     perception, why = choose_perception(a.perception, models_setup)
     print(f"demo: {why}", flush=True)
@@ -435,12 +416,12 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
         view = DemoView(a.scene, endpoint, out / "demo.rrd", out / "logs" / "view.log")
     from services.sim.realtime import ServiceFailed
 
-    rule = EndRule(max_time_s=a.timeout_s)
+    rule = EndRule(max_time_s=a.time_limit_s)
     t0 = time.monotonic()
     try:
         results = asyncio.run(
             drive(setup, steps, listen=a.listen, out=out, rule=rule, startup_s=STARTUP_S[perception],
-                  mode=a.mode, view=view)  # fmt: skip
+                  mode=a.fusion_mode, view=view)  # fmt: skip
         )
     except RouterUnavailable as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
@@ -452,7 +433,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "reflexnav demo") -> int
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     png = plot_trajectory(
-        scene, results, out / "trajectory.png", f"{scene.name}: {perception} perception, mode {a.mode}"
+        scene, results, out / "trajectory.png", f"{scene.name}: {perception} perception, mode {a.fusion_mode}"
     )
     print(f"demo: wrote {png} ({time.monotonic() - t0:.0f} s in all)", flush=True)
     for result in results:  # the last line is the summary of the last instruction

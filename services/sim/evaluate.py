@@ -2,7 +2,7 @@
 
     reflexnav eval --scene basic                       # every task x mode x 5 trials, fast, in-process
     reflexnav eval --scene basic --realtime            # the same, every service as its own process over zenoh
-    reflexnav eval --scene advanced --modes all        # the paper's instruction sequence in one run
+    reflexnav eval --scene advanced --fusion-mode all  # the paper's instruction sequence in one run
     reflexnav eval --scene basic --n-split 4,8,16      # a sweep: one result set per setting, and sweep.md
     reflexnav eval --scene basic --sector-profile      # the paper's preliminary experiment (N_split = 4)
 
@@ -35,7 +35,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from common.cliparse import Command, Parser, usage_error
+from common.cliparse import Command, Parser, check_output, usage_error
 from common.launcher import RouterUnavailable, parse_extra_args
 from common.settings import SettingsError
 from common.zconfig import BusConfigError, check_endpoint
@@ -164,7 +164,8 @@ def build_parser(prog: str = "reflexnav eval") -> Parser:
     p.add_argument(
         "--scene", default="basic", help="a shipped scene (basic, advanced) or a YAML/JSON file (default: basic)"
     )
-    p.add_argument("--modes", default="all,clip,detic", help="fusion modes, comma-separated (default: all,clip,detic)")
+    p.add_argument("--fusion-mode", default="all,clip,detic", metavar="MODES",
+                   help="fusion modes, comma-separated (default: all,clip,detic)")  # fmt: skip
     p.add_argument("--trials", type=int, default=5, help="trials per task and mode (default: 5)")
     p.add_argument(
         "--tasks", default="", help="only these tasks of the scene, numbered from 1, e.g. 1,3 (default: all)"
@@ -198,7 +199,7 @@ def build_parser(prog: str = "reflexnav eval") -> Parser:
         default=DEFAULT_JITTER_RAD,
         help=f"start heading perturbation, ± rad (default: {DEFAULT_JITTER_RAD})",
     )
-    p.add_argument("--max-time-s", type=float, default=30.0, help="a step ends after this long (default: 30)")
+    p.add_argument("--time-limit-s", type=float, default=30.0, help="a step ends after this long (default: 30)")
     p.add_argument(
         "--still-s", type=float, default=2.0, help="a step ends when the robot has not moved for this long (default: 2)"
     )
@@ -251,10 +252,10 @@ def parse(argv: Sequence[str], prog: str) -> Options:
         scene = load_scene(a.scene)
     except SceneError as exc:
         usage_error(prog, f"--scene: {exc}")
-    modes = tuple(m.strip() for m in a.modes.split(",") if m.strip())
+    modes = tuple(m.strip() for m in a.fusion_mode.split(",") if m.strip())
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
-        usage_error(prog, f"--modes: {', '.join(bad) or '(none)'} not among {', '.join(MODES)}")
+        usage_error(prog, f"--fusion-mode: {', '.join(bad) or '(none)'} not among {', '.join(MODES)}")
     if a.trials < 1:
         usage_error(prog, f"--trials: {a.trials} is below 1")
     if not scene.tasks and not a.sector_profile:
@@ -280,15 +281,16 @@ def parse(argv: Sequence[str], prog: str) -> Options:
             raise ValueError(f"--args: unknown service(s) {', '.join(sorted(unknown))}")
         if a.listen:
             check_endpoint(a.listen, "--listen")
-        if not (a.max_time_s > 0 and a.still_s > 0 and a.start_jitter_m >= 0 and a.start_jitter_rad >= 0):
-            raise ValueError("--max-time-s and --still-s must be positive, the jitters not negative")
+        if not (a.time_limit_s > 0 and a.still_s > 0 and a.start_jitter_m >= 0 and a.start_jitter_rad >= 0):
+            raise ValueError("--time-limit-s and --still-s must be positive, the jitters not negative")
     except (ValueError, BusConfigError) as exc:
         usage_error(prog, str(exc))
+    check_output(prog, "--out", Path(a.out), folder=True)  # before the run, not after it
     cfgs = configs(sweeps)
     opts = Options(
         scene=scene, scene_arg=a.scene, modes=modes, tasks=tasks, trials=a.trials, seed=a.seed, realtime=a.realtime, out=Path(a.out),
         perception=a.perception, configs=cfgs, swept=len(cfgs) > 1, ema_alpha=a.ema_alpha, extra=extra,
-        rule=EndRule(max_time_s=a.max_time_s, still_s=a.still_s), listen=a.listen, quiet=a.quiet,
+        rule=EndRule(max_time_s=a.time_limit_s, still_s=a.still_s), listen=a.listen, quiet=a.quiet,
         sector_profile=a.sector_profile, profile_frames=max(1, a.profile_frames), jitter_m=a.start_jitter_m,
         jitter_rad=a.start_jitter_rad,
     )  # fmt: skip

@@ -13,6 +13,15 @@ ceiling, two objects that overlap at the same heights, a start pose whose
 footprint circle overlaps a wall or an object, a target outside the room or
 inside an object, and a label that is not an LVIS v1 name.
 
+No file can make loading slow or deep: a scene is at most
+:data:`MAX_SCENE_BYTES`, with at most :data:`MAX_OBJECTS` objects (and
+:data:`MAX_ITEMS` regions or tasks, :data:`MAX_CORNERS` corners a polygon),
+nested at most :data:`MAX_DEPTH` levels (checked before JSON is parsed and
+while YAML is composed, so a deep document never recurses); YAML anchors
+and aliases are refused (a "billion laughs" of aliases is a few hundred
+bytes), and so is a mapping key that is not a plain value (``? [1, 2]``).
+A message quotes a value of the file at most :data:`QUOTE_CHARS` long.
+
 Labels are LVIS names the way LVIS writes them (``microwave_oven``,
 ``monitor_(computer_equipment)``); each object also keeps the detector
 vocabulary's exact spelling (``vocab_name``, from
@@ -34,6 +43,7 @@ import functools
 import json
 import math
 import re
+import reprlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -60,6 +70,19 @@ DEFAULT_FLOOR_COLOR = (128, 116, 100)
 DEFAULT_CEILING_COLOR = (238, 238, 236)
 #: Region floor colours when a region gives none, in order of appearance.
 REGION_PALETTE = ((206, 196, 160), (150, 170, 150), (170, 150, 170), (150, 160, 185), (190, 160, 140))
+
+#: The largest scene file (bytes): the shipped ones are 3 kB; PyYAML reads about 100 kB/s.
+MAX_SCENE_BYTES = 64 * 1024
+#: Most objects in a scene: the overlap check is quadratic (100 objects load in under a second).
+MAX_OBJECTS = 100
+#: Most regions, and most tasks, in a scene.
+MAX_ITEMS = 100
+#: Most corners of the room's or a region's polygon.
+MAX_CORNERS = 100
+#: Deepest nesting of lists and mappings (a scene needs 5: regions[i].polygon[j][k]).
+MAX_DEPTH = 16
+#: Longest quotation of a file's value in a message.
+QUOTE_CHARS = 40
 
 Color = tuple[int, int, int]
 
@@ -295,14 +318,24 @@ def load_scene(path_or_name: str | Path) -> Scene:
     path = resolve_scene_path(path_or_name)
     file = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_SCENE_BYTES + 1)  # bounded: a huge file (or /dev/zero) is never read whole
+        if len(raw) > MAX_SCENE_BYTES:
+            raise SceneError(_too_large(file))
+        text = raw.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{file}: scene: cannot read it ({_one_line(str(exc))})") from None
+        raise SceneError(f"{file}: scene: cannot read it ({_cut(_one_line(str(exc)), 120)})") from None
     return parse_scene(text, file, default_name=path.stem, json_format=path.suffix == ".json")
+
+
+def _too_large(file: str) -> str:
+    return f"{file}: scene: larger than {MAX_SCENE_BYTES // 1024} KiB, the most a scene may be"
 
 
 def parse_scene(text: str, file: str, *, default_name: str = "scene", json_format: bool = False) -> Scene:
     """Validate a scene document given as text; ``file`` is what messages name."""
+    if len(text) > MAX_SCENE_BYTES or len(text.encode("utf-8", "surrogatepass")) > MAX_SCENE_BYTES:
+        raise SceneError(_too_large(file))
     data = _parse_json(text, file) if json_format else _parse_yaml(text, file)
     return _build(_Reader(file), data, default_name, file)
 
@@ -311,16 +344,60 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
+def _cut(text: str, most: int = QUOTE_CHARS) -> str:
+    return text if len(text) <= most else text[: most - 1] + "…"
+
+
+_QUOTE = reprlib.Repr()
+_QUOTE.maxlevel, _QUOTE.maxstring, _QUOTE.maxother = 1, QUOTE_CHARS, QUOTE_CHARS
+_QUOTE.maxlist = _QUOTE.maxtuple = _QUOTE.maxdict = _QUOTE.maxset = 3
+
+
+def _quote(value: Any) -> str:
+    """``repr(value)`` cut short: a message never grows with the file (nor expands what it holds)."""
+    return _cut(_QUOTE.repr(value))
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that refuses repeated keys (PyYAML keeps the last silently) and reads ``1e-3`` as a number."""
+    """SafeLoader for scenes: refuses repeated keys (PyYAML keeps the last silently), keys that are not plain
+    values, anchors and aliases, and nesting deeper than MAX_DEPTH; reads ``1e-3`` as a number.
+
+    The depth is counted as the document is composed, one node at a time, so a
+    document nested 100 000 deep is refused at its 17th level: it never recurses.
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):  # type: ignore[no-untyped-def, override]
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+            raise yaml.composer.ComposerError(
+                None, None, "anchors and aliases (&name, *name) are not allowed in a scene", event.start_mark
+            )
+        if self._depth >= MAX_DEPTH:
+            raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_DEPTH} levels", event.start_mark)
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
 
     def construct_mapping(self, node, deep=False):  # type: ignore[override]
         seen = set()
         for key_node, _ in node.value:
             key = self.construct_object(key_node, deep=deep)
+            line = key_node.start_mark.line + 1
+            try:
+                hash(key)
+            except TypeError:  # `? [1, 2]`: a list (or a mapping) as a key
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"a key must be a plain value, not a {type(key).__name__}", key_node.start_mark
+                ) from None
             if key in seen:
                 raise yaml.constructor.ConstructorError(
-                    None, None, f"repeated key {key!r} (line {key_node.start_mark.line + 1})", key_node.start_mark
+                    None, None, f"repeated key {_quote(key)} (line {line})", key_node.start_mark
                 )
             seen.add(key)
         return super().construct_mapping(node, deep=deep)
@@ -339,7 +416,35 @@ def _parse_yaml(text: str, file: str) -> Any:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc)
-        raise SceneError(f"{file}: scene: not valid YAML{where} ({_one_line(str(problem))})") from None
+        raise SceneError(f"{file}: scene: not valid YAML{where} ({_cut(_one_line(str(problem)), 160)})") from None
+    except ValueError as exc:  # an integer of more than 4300 digits
+        raise SceneError(f"{file}: scene: not valid YAML ({_cut(_one_line(str(exc)), 160)})") from None
+
+
+def _json_depth_problem(text: str) -> str | None:
+    """Whether ``text`` nests deeper than MAX_DEPTH, read before parsing (json.loads recurses once per level).
+
+    One pass, brackets inside strings skipped; a document that is not JSON
+    is left to json.loads to report.
+    """
+    depth, in_string, escaped = 0, False, False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > MAX_DEPTH:
+                return f"nested deeper than {MAX_DEPTH} levels"
+        elif ch in "]}":
+            depth -= 1
+    return None
 
 
 def _parse_json(text: str, file: str) -> Any:
@@ -347,14 +452,17 @@ def _parse_json(text: str, file: str) -> Any:
         out = {}
         for k, v in pairs:
             if k in out:
-                raise ValueError(f"repeated key {k!r}")
+                raise ValueError(f"repeated key {_quote(k)}")
             out[k] = v
         return out
 
+    deep = _json_depth_problem(text)
+    if deep:
+        raise SceneError(f"{file}: scene: not valid JSON ({deep})")
     try:
         return json.loads(text, object_pairs_hook=unique)
-    except ValueError as exc:
-        raise SceneError(f"{file}: scene: not valid JSON ({_one_line(str(exc))})") from None
+    except (ValueError, RecursionError) as exc:
+        raise SceneError(f"{file}: scene: not valid JSON ({_cut(_one_line(str(exc)), 160)})") from None
 
 
 class _Reader:
@@ -364,13 +472,16 @@ class _Reader:
         self.file = file
 
     def fail(self, field_path: str, problem: str) -> NoReturn:
-        raise SceneError(f"{self.file}: {field_path}: {problem}")
+        raise SceneError(f"{self.file}: {_cut(field_path, 120)}: {_cut(problem, 300)}")
 
     @staticmethod
     def _show(value: Any) -> str:
+        """The kind of a wrong value, and the value itself when it is short (never a container's whole repr)."""
         kind = "boolean" if isinstance(value, bool) else "null" if value is None else type(value).__name__
-        text = repr(value)
-        return kind if len(text) > 40 or isinstance(value, (dict, list)) else f"{kind} {text}"
+        if isinstance(value, (dict, list, tuple, set)):
+            return kind
+        text = _QUOTE.repr(value)
+        return kind if len(text) > QUOTE_CHARS else f"{kind} {text}"
 
     def mapping(self, value: Any, path: str, required: tuple[str, ...], optional: tuple[str, ...]) -> dict:
         if not isinstance(value, dict):
@@ -378,7 +489,7 @@ class _Reader:
         allowed = required + optional
         for key in value:
             if key not in allowed:
-                self.fail(_join(path, str(key)), f"unknown field (expected one of: {', '.join(allowed)})")
+                self.fail(_join(path, _cut(str(key))), f"unknown field (expected one of: {', '.join(allowed)})")
         for key in required:
             if key not in value:
                 self.fail(_join(path, key), "missing (required)")
@@ -387,7 +498,10 @@ class _Reader:
     def number(self, value: Any, path: str, *, positive: bool = False, min_value: float | None = None) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             self.fail(path, f"expected a number, got {self._show(value)}")
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:  # an integer beyond any float
+            self.fail(path, "must be finite, got an integer beyond 1e308")
         if not math.isfinite(x):
             self.fail(path, f"must be finite, got {x}")
         if positive and x <= 0.0:
@@ -408,6 +522,8 @@ class _Reader:
             self.fail(path, f"expected a list of [x, y] corners, got {self._show(value)}")
         if len(value) < 3:
             self.fail(path, f"needs at least 3 corners, got {len(value)}")
+        if len(value) > MAX_CORNERS:
+            self.fail(path, f"{len(value)} corners; a polygon has at most {MAX_CORNERS}")
         pts = np.array([self.numbers(p, f"{path}[{i}]", 2) for i, p in enumerate(value)], dtype=np.float64)
         problem = geo.polygon_problem(pts)
         if problem:
@@ -436,11 +552,13 @@ class _Reader:
             out.append(int(v))
         return (out[0], out[1], out[2])
 
-    def items(self, value: Any, path: str) -> list:
+    def items(self, value: Any, path: str, most: int = MAX_ITEMS) -> list:
         if value is None:
             return []
         if not isinstance(value, (list, tuple)):
             self.fail(path, f"expected a list, got {self._show(value)}")
+        if len(value) > most:
+            self.fail(path, f"{len(value)} entries; a scene has at most {most}")
         return list(value)
 
 
@@ -489,9 +607,9 @@ def _label(reader: _Reader, value: Any, path: str) -> tuple[str, str]:
     name = vocab_name(label)
     if name is None:
         _, spellings = _lvis_lookup()
-        close = difflib.get_close_matches(label.replace(" ", "_"), spellings, n=3, cutoff=0.6)
+        close = difflib.get_close_matches(label.replace(" ", "_"), spellings, n=3, cutoff=0.6) if len(label) <= 64 else []
         hint = f" (close: {', '.join(close)})" if close else ""
-        reader.fail(path, f"{label!r} is not an LVIS v1 name{hint}")
+        reader.fail(path, f"{_quote(label)} is not an LVIS v1 name{hint}")
     return label, name
 
 
@@ -505,7 +623,7 @@ def _build(r: _Reader, data: Any, default_name: str, file: str) -> Scene:
         r.fail("room", f"corners run clockwise (signed area {area:.3f} m²); list them counter-clockwise")
     colors = {k: r.color(doc[k], k) for k in ("wall_color", "floor_color", "ceiling_color") if k in doc}
 
-    objects = [_object(r, o, f"objects[{i}]") for i, o in enumerate(r.items(doc.get("objects"), "objects"))]
+    objects = [_object(r, o, f"objects[{i}]") for i, o in enumerate(r.items(doc.get("objects"), "objects", MAX_OBJECTS))]
     for i, o in enumerate(objects):
         path = f"objects[{i}]"
         ok, why = geo.polygon_inside(o.footprint, room)
@@ -528,7 +646,7 @@ def _build(r: _Reader, data: Any, default_name: str, file: str) -> Scene:
         rname = r.string(m["name"], f"{path}.name")
         for k, prev in enumerate(regions):
             if prev.name == rname:
-                r.fail(f"{path}.name", f"{rname!r} repeats regions[{k}]")
+                r.fail(f"{path}.name", f"{_quote(rname)} repeats regions[{k}]")
         poly = r.polygon(m["polygon"], f"{path}.polygon")
         color = r.color(m["color"], f"{path}.color") if "color" in m else REGION_PALETTE[i % len(REGION_PALETTE)]
         regions.append(Region(rname, _readonly(poly), color))

@@ -74,12 +74,13 @@ class Settings(_Base):
         250.0, "the robot stops when no command came for this long (Fetch: 250)", min=10.0, max=10_000.0
     )
     freeze_on_collision: bool = setting(True, "a collision ends the run: the robot stays where it touched")
-    bridge_namespace: str = setting(
+    # The ROS 1 bridge's keys, spelt as the base spells them (--ros1-bridge-namespace, --ros1-cmd-vel-topic, ...).
+    ros1_bridge_namespace: str = setting(
         "", "zenoh-bridge-ros1's namespace chunk of the sensor keys ('' = none); the command is read in both forms"
     )
-    cmd_vel_topic: str = setting("/cmd_vel", "ROS topic of the base command")
-    scan_topic: str = setting("/base_scan", "ROS topic of the laser")
-    odom_topic: str = setting("/odom", "ROS topic of the odometry")
+    ros1_cmd_vel_topic: str = setting("/cmd_vel", "ROS topic of the base command")
+    ros1_scan_topic: str = setting("/base_scan", "ROS topic of the laser")
+    ros1_odom_topic: str = setting("/odom", "ROS topic of the odometry")
 
     def check(self) -> None:
         if self.band_height > self.band_width // 2:
@@ -127,10 +128,10 @@ class Simulator:
         self.codec = Ros1Codec()
         self.keys = rosio.bridge_keys(
             self.codec,
-            settings.bridge_namespace,
-            cmd_vel_topic=settings.cmd_vel_topic,
-            scan_topic=settings.scan_topic,
-            odom_topic=settings.odom_topic,
+            settings.ros1_bridge_namespace,
+            cmd_vel_topic=settings.ros1_cmd_vel_topic,
+            scan_topic=settings.ros1_scan_topic,
+            odom_topic=settings.ros1_odom_topic,
         )
         self.renderer = render.renderer(world.scene, world.band_width, world.band_height)
         #: rgb8 (the default) is rendered straight into the payload that travels; jpeg and bgr8 are built from a render

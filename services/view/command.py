@@ -1,8 +1,8 @@
 """``reflexnav view``: watch a run live in Rerun, or save it to an .rrd file.
 
     reflexnav view                         # a Rerun viewer window (needs a display)
-    reflexnav view --save run.rrd          # record instead of showing
-    reflexnav view --headless              # no display: save to reflexnav-view.rrd (or --save PATH)
+    reflexnav view --out run.rrd           # record instead of showing
+    reflexnav view --headless              # no display: save to reflexnav-view.rrd (or --out PATH)
     reflexnav view --scene basic           # also draw the simulated room from above
 
 It subscribes to every key of the namespace latest-only, so it never slows
@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from common.bus import ZenohBus
-from common.cliparse import Command, Parser, positive_number, usage_error
+from common.bus import BusUnavailable, ZenohBus
+from common.cliparse import Command, Parser, check_output, positive_number, usage_error
 from common.keys import Keys
 from common.log import RateLimitedLog, add_log_arguments, log_options, setup_logging
 from common.keys import SIM_TRUTH
@@ -42,7 +42,11 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
 
 
-async def view(bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None) -> int:
+async def view(
+    bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None, begin: Callable[[], None] = lambda: None
+) -> int:
+    """Draw the bus into ``rec`` until ``duration_s`` or a signal; ``begin()`` (save, or spawn the viewer) once
+    the bus is open."""
     from services.view.viewer import ViewLogger
 
     logger = ViewLogger(rec, scene)
@@ -80,6 +84,7 @@ async def view(bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None) ->
             await asyncio.sleep(0)
 
     async with bus:
+        begin()  # only now: without a router there is no file to leave behind, no window to close
         tasks = []
         for key, decode, draw in feeds:
             sub = bus.subscribe_latest(key, decode, fetch_current=(key == keys.cmd_instruction))
@@ -100,8 +105,8 @@ async def view(bus: ZenohBus, rec: Any, scene: Any, duration_s: float | None) ->
 
 def main(argv: Sequence[str], prog: str) -> int:
     parser = Parser(prog=prog, description=__doc__)
-    parser.add_argument("--save", type=Path, metavar="FILE.rrd", help="record to this file instead of opening a viewer")
-    parser.add_argument("--headless", action="store_true", help=f"no display: save (to --save, or {DEFAULT_SAVE})")
+    parser.add_argument("--out", type=Path, metavar="FILE.rrd", help="record to this file instead of opening a viewer")
+    parser.add_argument("--headless", action="store_true", help=f"no display: save (to --out, or {DEFAULT_SAVE})")
     parser.add_argument("--scene", help="draw this simulated scene from above (a shipped name or a file)")
     parser.add_argument("--duration-s", type=positive_number(86400), default=None, help="stop after this long (default: Ctrl-C)")
     add_bus_arguments(parser)
@@ -113,9 +118,9 @@ def main(argv: Sequence[str], prog: str) -> int:
         level, _ = log_options(args)
     except (BusConfigError, ValueError) as exc:
         usage_error(prog, str(exc))
-    save = args.save or (Path(DEFAULT_SAVE) if args.headless or not has_display() else None)
-    if save is not None and (save.is_dir() or not save.parent.is_dir()):
-        usage_error(prog, f"--save {save}: not a file in an existing folder")
+    save = args.out or (Path(DEFAULT_SAVE) if args.headless or not has_display() else None)
+    if save is not None:
+        check_output(prog, "--out", save)
     scene = None
     if args.scene:
         from services.sim.scene import SceneError, load_scene
@@ -133,21 +138,26 @@ def main(argv: Sequence[str], prog: str) -> int:
     from services.view.viewer import blueprint
 
     rec = rr.RecordingStream("reflexnav", recording_id=f"reflexnav-{int(time.time())}")
-    if save is not None:
-        rec.save(str(save), default_blueprint=blueprint())
-        print(f"saving the view to {save}", file=sys.stderr)
-    else:
+
+    def begin() -> None:
+        if save is not None:
+            rec.save(str(save), default_blueprint=blueprint())
+            print(f"saving the view to {save}", file=sys.stderr)
+            return
         # The viewer is the ``rerun`` executable rerun-sdk installs beside this Python; Rerun looks for it
         # in PATH only, which need not hold the virtual environment's bin (``.venv/bin/reflexnav view``).
         here = str(Path(sys.executable).parent)
         if shutil.which("rerun") is None and shutil.which("rerun", path=here):
             os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
         rec.spawn(default_blueprint=blueprint())
+
     bus = ZenohBus(config, keys=Keys(options.namespace), describe=options.describe(), shm=options.shm)
     try:
-        return _run(view(bus, rec, scene, args.duration_s))
+        return _run(view(bus, rec, scene, args.duration_s, begin))
+    except BusUnavailable as exc:
+        usage_error(prog, str(exc))
     finally:
         rec.flush()  # everything logged reaches the file (or the viewer) before the process ends
 
 
-COMMAND = Command("view", "watch a run in Rerun (--save/--headless: to an .rrd file)", main)
+COMMAND = Command("view", "watch a run in Rerun (--out/--headless: to an .rrd file)", main)
