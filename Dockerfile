@@ -19,8 +19,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin reflexnav \
- && mkdir -p /cache/huggingface /etc/reflexnav \
- && chown reflexnav:reflexnav /cache/huggingface
+ && mkdir -p /cache/huggingface /etc/reflexnav /var/lib/reflexnav \
+ && chown reflexnav:reflexnav /cache/huggingface /var/lib/reflexnav
 WORKDIR /app
 COPY pyproject.toml constraints.txt ./
 COPY scripts/requirements.py scripts/

@@ -98,7 +98,14 @@ services:
     <<: *robot
     profiles: [robot]
     command: python -m services.base --base ros1
-    environment: { REFLEXNAV_ZENOH_CONFIG: deploy/zenoh/robot-base.json5 }
+    # The e-stop latch outlives the container: an engaged e-stop holds after any restart of the robot.
+    volumes:
+      - ./deploy/zenoh:/app/deploy/zenoh:ro
+      - ./deploy/certs:/app/deploy/certs:ro
+      - robot-state:/var/lib/reflexnav
+    environment:
+      REFLEXNAV_ZENOH_CONFIG: deploy/zenoh/robot-base.json5
+      REFLEXNAV_BASE_ESTOP_STATE: /var/lib/reflexnav/estop.json
     healthcheck: { <<: *health, test: [CMD, reflexnav, status, --duration-s, "0.1", --require, base] }
     depends_on: [router]
   ros-bridge:
@@ -157,6 +164,10 @@ services:
     <<: *sim
     profiles: [sim]
     command: python -m services.base --base ros1
+    volumes: ["sim-state:/var/lib/reflexnav"]
+    environment:
+      <<: *sim-env
+      REFLEXNAV_BASE_ESTOP_STATE: /var/lib/reflexnav/estop.json
     healthcheck: { <<: *health, test: [CMD, reflexnav, status, --duration-s, "0.1", --require, base] }
     depends_on: [sim-router]
   sim-fusion:
@@ -179,6 +190,9 @@ services:
     depends_on: [sim-router]
 
 volumes:
+  # The base's e-stop latch (--estop-state), kept across restarts of its container.
+  robot-state:
+  sim-state:
   # The models download once into this volume (ViT-B-32 openai, OWL-ViT base-patch32), then
   # HF_HUB_OFFLINE=1 keeps the scorers off the network.
   models:

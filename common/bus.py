@@ -37,16 +37,16 @@ from enum import Enum
 from typing import Any, AsyncIterator, Awaitable, Callable, Generic, Iterable, TypeVar
 
 from common.clock import Backoff, Clock, SystemClock
-from common.keys import Keys, key_matches
+from common.keys import Keys, is_concrete, key_matches
 from common.log import RateLimitedLog
 from common.messages import Message, MessageError
-from common.zconfig import zenoh_reason
+from common.zconfig import unreachable_hint, zenoh_reason
 
 log = logging.getLogger("reflexnav.bus")
 
 T = TypeVar("T")
 Decoder = Callable[[bytes], T]
-#: Decides whether ``new`` replaces ``old`` in a latest-only slot.
+#: Decides whether ``new`` replaces ``old`` (None: nothing held yet) in a latest-only slot.
 Newer = Callable[[Any, Any], bool]
 
 
@@ -86,10 +86,11 @@ def _payload_bytes(msg: Message | bytes | bytearray) -> bytes | bytearray:
 class _Subscription(Generic[T]):
     """Shared machinery: decode on the producer's thread, wake the loop once."""
 
-    def __init__(self, bus: Bus, key: str, decoder: Decoder[T]) -> None:
+    def __init__(self, bus: Bus, key: str, decoder: Decoder[T], concrete_only: bool = True) -> None:
         self._bus = bus
         self.key = key
         self._decoder = decoder
+        self._concrete_only = concrete_only
         self._loop = bus.loop
         self._lock = threading.Lock()
         self._event = asyncio.Event()
@@ -101,6 +102,11 @@ class _Subscription(Generic[T]):
 
     # -- producer side (any thread) -------------------------------------------------
     def _on_payload(self, key: str, payload: bytes) -> None:
+        if self._concrete_only and not is_concrete(key):
+            # zenoh delivers a put on `**/cmd/estop` or `cmd/*` to a `cmd/estop` subscriber under that
+            # expression: reflexnav's data only ever comes on concrete keys, so such a sample is refused.
+            self._bus._reject(key, MessageError("a sample on a key expression with wildcards: only concrete keys carry data"))
+            return
         try:
             msg = self._decoder(payload)
         except Exception as exc:  # a decoder must never take a callback down
@@ -165,24 +171,33 @@ class _Subscription(Generic[T]):
 
 
 class LatestSubscription(_Subscription[T]):
-    """Keeps only the newest message per concrete key (a wildcard key has several)."""
+    """Keeps only the newest message per concrete key (a wildcard key has several).
 
-    def __init__(self, bus: Bus, key: str, decoder: Decoder[T], newer: Newer | None = None) -> None:
-        super().__init__(bus, key, decoder)
+    A concrete subscription has one slot, whatever key a sample names, so
+    ``newer`` orders every sample of the logical key against the one held;
+    ``newer`` is asked for the first sample too (with ``None`` held).
+    """
+
+    def __init__(
+        self, bus: Bus, key: str, decoder: Decoder[T], newer: Newer | None = None, concrete_only: bool = True
+    ) -> None:
+        super().__init__(bus, key, decoder, concrete_only)
         self._newer = newer
+        self._wildcard = not is_concrete(key)
         self._slots: dict[str, Received[T]] = {}
         self._unseen: dict[str, None] = {}  # insertion-ordered set
         #: Valid messages not taken because ``newer`` said the held one wins (an older instruction, say).
         self.ignored = 0
 
     def _store(self, item: Received[T]) -> bool:
-        old = self._slots.get(item.key)
-        if old is not None and self._newer is not None and not self._newer(old.msg, item.msg):
+        slot = item.key if self._wildcard else self.key
+        old = self._slots.get(slot)
+        if self._newer is not None and not self._newer(old.msg if old is not None else None, item.msg):
             self.ignored += 1
             return False
-        self._slots[item.key] = item
-        self._unseen.pop(item.key, None)
-        self._unseen[item.key] = None
+        self._slots[slot] = item
+        self._unseen.pop(slot, None)
+        self._unseen[slot] = None
         return True
 
     def _pop(self) -> Received[T] | None:
@@ -221,10 +236,10 @@ class LatestSubscription(_Subscription[T]):
 class QueuedSubscription(_Subscription[T]):
     """A FIFO of at most ``depth`` messages; the oldest is dropped on overflow."""
 
-    def __init__(self, bus: Bus, key: str, decoder: Decoder[T], depth: int) -> None:
+    def __init__(self, bus: Bus, key: str, decoder: Decoder[T], depth: int, concrete_only: bool = True) -> None:
         if depth < 1:
             raise ValueError(f"depth must be >= 1, got {depth}")
-        super().__init__(bus, key, decoder)
+        super().__init__(bus, key, decoder, concrete_only)
         self._queue: collections.deque[Received[T]] = collections.deque()
         self._depth = depth
         #: Messages dropped because the consumer fell ``depth`` behind.
@@ -242,17 +257,38 @@ class QueuedSubscription(_Subscription[T]):
 
 
 class Publisher:
-    """Publishes on one key; ``put`` takes a Message (encoded here) or raw bytes."""
+    """Publishes on one key; ``put`` takes a Message (encoded here) or raw bytes.
 
-    def __init__(self, key: str, put: Callable[[bytes], None], undeclare: Callable[[], None]) -> None:
+    ``matched()`` says whether a subscriber of this key is known to this
+    session (zenoh's matching status): a tool that must not lose its first
+    messages waits on it (``wait_matched``) instead of sleeping.
+    """
+
+    def __init__(
+        self, key: str, put: Callable[[bytes], None], undeclare: Callable[[], None], matched: Callable[[], bool] | None = None
+    ) -> None:
         self.key = key
         self._put = put
         self._undeclare = undeclare
+        self._matched = matched or (lambda: True)
         self.sent = 0
 
     def put(self, msg: Message | bytes) -> None:
         self._put(_payload_bytes(msg))
         self.sent += 1
+
+    def matched(self) -> bool:
+        """Whether a subscriber matching this key is known now."""
+        return self._matched()
+
+    async def wait_matched(self, timeout_s: float) -> bool:
+        """Until a subscriber matches this key or ``timeout_s`` passes; returns whether one does."""
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while not self.matched():
+            if asyncio.get_running_loop().time() >= deadline:
+                return False
+            await asyncio.sleep(0.01)
+        return True
 
     def close(self) -> None:
         self._undeclare()
@@ -336,6 +372,9 @@ class Bus(ABC):
         self._dropped_lock = threading.Lock()
         #: Rejected payloads per concrete key.
         self.dropped: collections.Counter[str] = collections.Counter()
+        #: What the process reports beside its counters in its ``stats/<service>/<id>`` answer (common.service):
+        #: name -> a callable giving a msgpack-able value (a scorer: the instruction id it scores for).
+        self.reports: dict[str, Callable[[], Any]] = {}
 
     @property
     def loop(self) -> asyncio.AbstractEventLoop:
@@ -375,17 +414,24 @@ class Bus(ABC):
         newer: Newer | None = None,
         fetch_current: bool = False,
         fetch_timeout_s: float = 1.0,
+        concrete_only: bool = True,
     ) -> LatestSubscription[T]:
-        """Latest-only subscription; ``fetch_current`` also asks live holders (see serve_latest)."""
-        sub = LatestSubscription(self, key, decoder, newer)
+        """Latest-only subscription; ``fetch_current`` also asks live holders (see serve_latest).
+
+        A sample whose key has wildcards (a put on ``**/cmd/estop``) is refused unless ``concrete_only``
+        is off, for keys that a foreign publisher names so (zenoh-bridge-ros1's literal ``*`` chunk).
+        """
+        sub = LatestSubscription(self, key, decoder, newer, concrete_only)
         sub._undeclare = self._declare_subscriber(key, sub._on_payload)
         self._closables.append(sub)
         if fetch_current:
             self.spawn(self.fetch_into(sub, fetch_timeout_s))
         return sub
 
-    def subscribe_queued(self, key: str, decoder: Decoder[T], depth: int = 8) -> QueuedSubscription[T]:
-        sub = QueuedSubscription(self, key, decoder, depth)
+    def subscribe_queued(
+        self, key: str, decoder: Decoder[T], depth: int = 8, *, concrete_only: bool = True
+    ) -> QueuedSubscription[T]:
+        sub = QueuedSubscription(self, key, decoder, depth, concrete_only)
         sub._undeclare = self._declare_subscriber(key, sub._on_payload)
         self._closables.append(sub)
         return sub
@@ -437,6 +483,18 @@ class Bus(ABC):
 
         def provide() -> list[tuple[str, bytes]]:
             return [(r.key, encode(r.msg)) for r in sub.all_latest()]
+
+        self.serve(key, provide)
+
+    def serve_held(self, key: str, sub: LatestSubscription[Any]) -> None:
+        """Answer queries on concrete ``key`` with the newest message ``sub`` holds, under ``key`` itself.
+
+        What an acting service confirms under its own identity (``held/<service>/<id>/...``, common.keys).
+        """
+
+        def provide() -> list[tuple[str, bytes]]:
+            got = sub.latest()
+            return [] if got is None else [(key, _payload_bytes(got.msg))]
 
         self.serve(key, provide)
 
@@ -653,10 +711,8 @@ class ZenohBus(Bus):
                 return
             except zenoh.ZError as exc:
                 if not self._open_retry:
-                    raise BusUnavailable(
-                        f"cannot reach zenoh at {self._describe} ({zenoh_reason(exc)}); "
-                        "is `reflexnav up` (or a zenoh router) running?"
-                    ) from None
+                    hint = await asyncio.to_thread(unreachable_hint, self._config)
+                    raise BusUnavailable(f"cannot reach zenoh at {self._describe} ({zenoh_reason(exc)}); {hint}") from None
                 delay = backoff.next()
                 log.warning("waiting for zenoh", extra={"fields": {"at": self._describe, "retry_s": delay}})
                 await asyncio.sleep(delay)
@@ -695,7 +751,7 @@ class ZenohBus(Bus):
         pub = self.session.declare_publisher(key, **self._publisher_options(traffic))
         shm = self.shm
         put = pub.put if shm is None else (lambda payload: pub.put(shm.wrap(payload)))
-        return Publisher(key, put, pub.undeclare)
+        return Publisher(key, put, pub.undeclare, lambda: bool(pub.matching_status.matching))
 
     def _put(self, key: str, payload: bytes, traffic: Traffic) -> None:
         if self.shm is not None:
@@ -807,7 +863,10 @@ class MemoryBus(Bus):
         return self._remove(self.network.subscribers, entry)
 
     def _declare_publisher(self, key: str, traffic: Traffic) -> Publisher:
-        return Publisher(key, lambda payload: self.network.deliver(key, payload), lambda: None)
+        def matched() -> bool:
+            return any(key_matches(p, key) or key_matches(key, p) for p, _ in list(self.network.subscribers))
+
+        return Publisher(key, lambda payload: self.network.deliver(key, payload), lambda: None, matched)
 
     def _put(self, key: str, payload: bytes, traffic: Traffic) -> None:
         self.network.deliver(key, payload)

@@ -32,9 +32,19 @@ from common.bus import BusUnavailable, Traffic, ZenohBus
 from common.cliparse import EXIT_USAGE, Command, Parser, positive_number, usage_error
 from common.instruction import next_instruction_id
 from common.keys import Keys
-from common.launcher import DEFAULT_LISTEN, SERVICES, LaunchPlan, RouterUnavailable, parse_extra_args, router_options, up
+from common.launcher import (
+    DEFAULT_LISTEN,
+    SERVICES,
+    LaunchPlan,
+    RouterUnavailable,
+    merge_args,
+    parse_extra_args,
+    registered_profiles,
+    router_options,
+    up,
+)
 from common.log import add_log_arguments, log_options, setup_logging
-from common.messages import MAX_LABEL_CHARS, MAX_SEQ, MODES, EStop, Instruction, peek_header
+from common.messages import MAX_LABEL_CHARS, MODES, EStop, Instruction, MessageError, Velocity, peek_header
 from common.zconfig import BusConfigError, add_bus_arguments, bus_options_from_args, init_zenoh_log, zenoh_config
 
 log = logging.getLogger("reflexnav")
@@ -63,7 +73,36 @@ def _client_bus(args: argparse.Namespace) -> tuple[ZenohBus, str]:
 
 
 # -- say ----------------------------------------------------------------------------------
+def _who(key: str) -> str:
+    """``held/<service>/<instance>/<what>`` (under any namespace) as ``service on instance``."""
+    *_, service, instance, _what = key.split("/")
+    return f"{service} {instance}"
+
+
+async def _confirmed(bus: ZenohBus, key: str, decoder: Any, ok: Any, timeout_s: float, again: Any = None) -> list[str]:
+    """Ask ``key`` (an acting service's ``held/...``) until an answer satisfies ``ok``; who answered so.
+
+    ``again`` (if given) runs before every round: the e-stop is re-published until it is confirmed.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if again is not None:
+            again()
+        replies = await bus.query(key, decoder, timeout_s=min(0.5, timeout_s))
+        who = sorted(_who(r.key) for r in replies if ok(r.msg))
+        if who or time.monotonic() >= deadline:
+            return who
+        await asyncio.sleep(0.05)
+
+
 async def say(args: argparse.Namespace) -> int:
+    """Publish an instruction and confirm it from fusion, the one service that drives by it.
+
+    Its id is larger than every id the robot's holders report (and than the
+    clock in ms): those holders refuse an id far beyond theirs, and only the
+    robot's holders may answer the query (docs/deploy.md), so no other
+    process can hand out an id that locks this command out.
+    """
     text = "" if args.stop else " ".join(args.text).strip()
     if not text and not args.stop:
         print("reflexnav say: give an instruction, or --stop", file=sys.stderr)
@@ -72,30 +111,19 @@ async def say(args: argparse.Namespace) -> int:
     async with bus:
         key = bus.keys.cmd_instruction
         known = [r.msg for r in await bus.query(key, Instruction.decode, timeout_s=args.timeout_s)]
-        ins_id = next_instruction_id(known, time.time_ns())
-        if ins_id > MAX_SEQ:
-            print(
-                f"reflexnav say: a holder reports instruction id {MAX_SEQ}, the largest there is; no newer instruction "
-                "can replace it until every holder restarts (or a holder of that id is not yours: check who publishes it)",
-                file=sys.stderr,
-            )
-            return 1
-        ins = Instruction(id=ins_id, text=text, stamp_ns=time.time_ns(), mode=args.fusion_mode or "")
+        ins = Instruction(id=next_instruction_id(known, time.time_ns()), text=text, stamp_ns=time.time_ns(), mode=args.fusion_mode or "")
         bus.put(key, ins)
-        # Confirm: ask the holders (clip, detic, fusion, the launcher) what they now hold.
-        holders = 0
-        deadline = time.monotonic() + args.timeout_s
-        while time.monotonic() < deadline:
-            replies = await bus.query(key, Instruction.decode, timeout_s=args.timeout_s)
-            holders = sum(1 for r in replies if r.msg.id == ins.id)
-            if holders:
-                break
-            await asyncio.sleep(0.05)
+        who = await _confirmed(
+            bus, bus.keys.held_by("fusion", "instruction"), Instruction.decode, lambda m: m.id == ins.id, args.timeout_s
+        )
     what = "stop" if ins.is_stop else repr(ins.text)
-    if holders:
-        print(f"instruction {ins.id}: {what} (held by {holders} process{'es' if holders != 1 else ''})")
+    if who:
+        print(f"instruction {ins.id}: {what} (held by {', '.join(who)})")
         return 0
-    print(f"instruction {ins.id}: {what} published, but no service confirmed it", file=sys.stderr)
+    print(
+        f"instruction {ins.id}: {what} published, but fusion did not confirm it (is fusion running? `reflexnav status`)",
+        file=sys.stderr,
+    )
     return 1
 
 
@@ -107,9 +135,9 @@ def _estop_reason(raw: str) -> str:
 
 
 async def estop(args: argparse.Namespace) -> int:
-    """Engage (or ``--release``) the latched e-stop and confirm who holds it.
+    """Engage (or ``--release``) the latched e-stop and confirm it from the base, the one service that obeys it.
 
-    It is re-published until a holder reports exactly this state, so a
+    It is re-published until the base reports exactly this state, so a
     sample lost while the session settles cannot leave the robot running.
     """
     engaged = not args.release
@@ -117,20 +145,15 @@ async def estop(args: argparse.Namespace) -> int:
     async with bus:
         key = bus.keys.cmd_estop
         state = EStop(stamp_ns=time.time_ns(), engaged=engaged, reason=args.reason)
-        holders = 0
-        deadline = time.monotonic() + args.timeout_s
-        while True:
-            bus.put(key, state, Traffic.CONTROL)
-            replies = await bus.query(key, EStop.decode, timeout_s=min(0.5, args.timeout_s))
-            holders = sum(1 for r in replies if r.msg == state)
-            if holders or time.monotonic() >= deadline:
-                break
-            await asyncio.sleep(0.05)
+        who = await _confirmed(
+            bus, bus.keys.held_by("base", "estop"), EStop.decode, lambda m: m == state, args.timeout_s,
+            again=lambda: bus.put(key, state, Traffic.CONTROL),
+        )  # fmt: skip
     what = "engaged" if engaged else "released"
-    if holders:
-        print(f"e-stop {what} (held by {holders} process{'es' if holders != 1 else ''})")
+    if who:
+        print(f"e-stop {what} (held by {', '.join(who)})")
         return 0
-    print(f"e-stop {what}: published, but no service confirmed it", file=sys.stderr)
+    print(f"e-stop {what}: published, but the base did not confirm it (is the base running? `reflexnav status`)", file=sys.stderr)
     return 1
 
 
@@ -150,29 +173,72 @@ def _shm_text(shm: Any) -> str:
     return f"out {shm['written']}, fallback {shm['fallbacks']}, in {shm['received']}"
 
 
+def _held_text(held: list[tuple[str, bytes]], live: set[str]) -> tuple[str, str]:
+    """What fusion drives by and what the base obeys, from their ``held/...`` answers, for status."""
+    instruction = "none yet" if "fusion" in live else "- (fusion is not running)"
+    estop = "none yet" if "base" in live else "- (the base is not running)"
+    for key, payload in sorted(held):
+        try:
+            if key.endswith("/instruction"):
+                ins = Instruction.decode(payload)
+                instruction = f"{ins.id}: {'stop' if ins.is_stop else repr(ins.text)}" + (f" (mode {ins.mode})" if ins.mode else "")
+            elif key.endswith("/estop"):
+                state = EStop.decode(payload)
+                estop = ("ENGAGED" if state.engaged else "released") + (f" ({state.reason!r})" if state.reason else "")
+        except MessageError:
+            continue
+    return instruction, estop
+
+
+def _reason_of(payload: bytes | None) -> str:
+    """Fusion's latest decision, from the last ``cmd/velocity`` seen."""
+    if payload is None:
+        return "- (no cmd/velocity seen)"
+    try:
+        v = Velocity.decode(payload)
+    except MessageError:
+        return "- (undecodable)"
+    return f"{v.reason}" + (f", mode {v.mode}" if v.mode else "") + f" (v {v.linear_x_mps:.2f} m/s, w {v.angular_z_radps:.2f} rad/s)"
+
+
 async def status(args: argparse.Namespace) -> int:
+    """Live and ready services, what the robot drives by (instruction, e-stop, fusion's reason), every key's rate."""
     bus, where = _client_bus(args)
     stats: dict[str, list] = collections.defaultdict(lambda: [0, 0, None])  # count, bytes, last stamp
+    last_velocity: list[bytes] = []
 
     def on_sample(key: str, payload: bytes) -> None:
         s = stats[key]
         s[0] += 1
         s[1] += len(payload)
         s[2] = _stamp_of(payload)
+        if key == bus.keys.cmd_velocity:
+            last_velocity[:] = [payload]
 
     async with bus:
         # A raw wildcard subscription: status reads every key without decoding whole messages.
         undeclare = bus.tap(bus.keys.key("**"), on_sample)
-        tokens = await bus.alive(bus.keys.health_all, timeout_s=1.0)
-        counters = {key: peek_header(payload) or {} for key, payload in await bus.query_raw(bus.keys.stats_all, 1.0)}
+        tokens, ready, counters, held = await asyncio.gather(
+            bus.alive(bus.keys.health_all, timeout_s=1.0),
+            bus.alive(bus.keys.ready_all, timeout_s=1.0),
+            bus.query_raw(bus.keys.stats_all, 1.0),
+            bus.query_raw(bus.keys.held_all, 1.0),
+        )
+        counters = {key: peek_header(payload) or {} for key, payload in counters}
         t0 = time.monotonic()
         await asyncio.sleep(args.duration_s)
         elapsed = time.monotonic() - t0
         undeclare()
     now = time.time_ns()
+    ready_ids = {tuple(t.split("/")[-2:]) for t in ready}
+    live = {token.split("/")[-2] for token in tokens}
+    instruction, estop_state = _held_text(held, live)
     print(f"bus: {where}  namespace: {bus.keys.namespace or '-'}")
-    print(f"\nservices ({len(tokens)} live):")
-    print(f"  {'service':<10} {'instance':<28} {'shared memory':<32} dropped")
+    print(f"instruction: {instruction}")
+    print(f"e-stop:      {estop_state}")
+    print(f"fusion:      {_reason_of(last_velocity[0] if last_velocity else None)}")
+    print(f"\nservices ({len(tokens)} live, {len(ready_ids)} ready):")
+    print(f"  {'service':<10} {'instance':<28} {'state':<8} {'shared memory':<32} dropped")
     for token in tokens:
         *_, service, instance = token.split("/")
         counts = next((c for k, c in counters.items() if k.endswith(f"/{service}/{instance}")), {})
@@ -183,7 +249,11 @@ async def status(args: argparse.Namespace) -> int:
             text = f"{total}" + (f" ({where})" if where else "")
         else:
             text = "-"
-        print(f"  {service:<10} {instance:<28} {_shm_text(counts.get('shm', '-')):<32} {text}")
+        state = "ready" if (service, instance) in ready_ids else "starting"
+        held = counts.get("instruction")  # a scorer's report: the id it scores for (it answers no query for it)
+        if isinstance(held, dict) and held:
+            text += f"; scoring for instruction {', '.join(str(i) for i in sorted(set(held.values())))}"
+        print(f"  {service:<10} {instance:<28} {state:<8} {_shm_text(counts.get('shm', '-')):<32} {text}")
     print(f"\nkeys over {elapsed:.1f} s:")
     print(f"  {'key':<28} {'rate_hz':>8} {'age_ms':>9} {'kB/msg':>8}")
     for key in sorted(stats):
@@ -192,10 +262,11 @@ async def status(args: argparse.Namespace) -> int:
         print(f"  {key:<28} {count / elapsed:8.1f} {age} {nbytes / count / 1e3:8.1f}")
     if not stats:
         print("  (nothing published)")
-    live = {token.split("/")[-2] for token in tokens}
-    missing = [name for name in args.require if name not in live]
+    ready_names = {service for service, _ in ready_ids}
+    missing = [name for name in args.require if name not in ready_names]
     if missing:
-        print(f"reflexnav status: not live: {', '.join(missing)}", file=sys.stderr)
+        what = ", ".join(f"{n} ({'live, still starting' if n in live else 'not live'})" for n in missing)
+        print(f"reflexnav status: not ready: {what}", file=sys.stderr)
         return 1
     return 0
 
@@ -220,9 +291,14 @@ def _prepare_up(args: argparse.Namespace) -> None:
     endpoint, else on the default loopback one.
     """
     listen = args.listen[-1] if args.listen else _file_listen(args.zenoh_config) or DEFAULT_LISTEN
-    services = tuple(s.strip() for s in args.services.split(",") if s.strip())
+    profile = registered_profiles()[args.profile] if getattr(args, "profile", None) else None
+    if args.services is not None:
+        services = tuple(s.strip() for s in args.services.split(",") if s.strip())
+    else:
+        services = profile.services if profile is not None else SERVICES
+    extra = merge_args(profile.args if profile is not None else {}, parse_extra_args(args.args))
     args.plan = LaunchPlan(
-        listen=listen, services=services, namespace=args.namespace or "", extra_args=parse_extra_args(args.args),
+        listen=listen, services=services, namespace=args.namespace or "", extra_args=extra,
         child_zenoh_config=getattr(args, "child_zenoh_config", "") or "",
     )  # fmt: skip
     args.router_options = router_options(args.plan, bus_options_from_args(args, defaults=router_options(args.plan)))
@@ -260,7 +336,13 @@ def build_parser(commands: dict[str, Command] | None = None) -> argparse.Argumen
     ):
         p = sub.add_parser(name, help=what, description=what)
         if name == "up":
-            p.add_argument("--services", default=services, help=f"comma-separated services to start (default: {services})")
+            profiles = registered_profiles()
+            p.add_argument(
+                "--profile", choices=sorted(profiles), metavar="NAME",
+                help="a named system: " + "; ".join(f"{n}: {pr.help}" for n, pr in sorted(profiles.items()))
+                + " (--services and --args still apply)",
+            )  # fmt: skip
+            p.add_argument("--services", default=None, help=f"comma-separated services to start (default: {services})")
             p.add_argument(
                 "--args",
                 action="append",
@@ -293,11 +375,14 @@ def build_parser(commands: dict[str, Command] | None = None) -> argparse.Argumen
     add_bus_arguments(p)
     p.set_defaults(run=estop)
 
-    p = sub.add_parser("status", help="list live services and the rate and age of every key")
+    p = sub.add_parser(
+        "status", help="live and ready services, the instruction, the e-stop, fusion's latest reason, and every key's rate"
+    )
     p.add_argument("--duration-s", type=_positive_seconds, default=2.0, help="how long to listen")
     p.add_argument(
         "--require", type=_service_names, default=[], metavar="SERVICE[,SERVICE]",
-        help="exit 1 unless these services are live (a container healthcheck: --require fusion --duration-s 0.1)",
+        help="exit 1 unless these services are ready: a scorer once its model is loaded, the others once started "
+        "(a container healthcheck: --require fusion --duration-s 0.1)",
     )
     add_bus_arguments(p)
     p.set_defaults(run=status)

@@ -20,16 +20,26 @@ process that (re)starts while the e-stop is engaged learns it at once; when
 holders disagree, an engaged answer wins (a starting process errs on the
 safe side). Who may publish on the key at all is the router's access-control
 list's business (only the operator: docs/deploy.md).
+
+The base also keeps its latch in a file (:class:`EStopFile`): a restart of
+the whole robot (router, fusion and the base at once, so that no holder is
+left to answer) would otherwise forget an engaged e-stop. It starts engaged
+when the file says engaged or cannot be read, and motion after that needs
+the operator's release.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
+from pathlib import Path
 
 from common.bus import Bus, LatestSubscription
+from common.cliparse import output_problem
 from common.log import RateLimitedLog
-from common.messages import EStop
+from common.messages import MAX_LABEL_CHARS, EStop
 
 log = logging.getLogger("reflexnav.estop")
 
@@ -71,8 +81,8 @@ class LatchedEStop:
                 self.sub.offer(key, payload)
                 held = True
 
-    def _accept(self, held: EStop, new: EStop) -> bool:
-        """Whether ``new`` (arriving now, after ``held``) replaces the held state; runs on zenoh's threads."""
+    def _accept(self, held: EStop | None, new: EStop) -> bool:
+        """Whether ``new`` (arriving now, after ``held``, or first) replaces the held state; runs on zenoh's threads."""
         skew_ns = new.stamp_ns - self._clock.time_ns()
         if new.engaged:
             if abs(skew_ns) > self._max_skew_ns:
@@ -99,3 +109,86 @@ class LatchedEStop:
     def engaged(self) -> bool:
         state = self.state
         return state is not None and state.engaged
+
+
+#: The e-stop state file's format version.
+STATE_VERSION = 1
+
+
+def default_state_path(namespace: str = "", env: dict[str, str] | None = None) -> Path:
+    """Where the base keeps its latch unless told (``--estop-state``): ``$XDG_STATE_HOME/reflexnav/estop.json``
+    (``~/.local/state`` when unset), one file per robot namespace (``estop-fetch1.json``)."""
+    env = os.environ if env is None else env  # type: ignore[assignment]
+    root = Path(env.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")
+    name = f"estop-{namespace.replace('/', '_')}.json" if namespace else "estop.json"
+    return root / "reflexnav" / name
+
+
+class EStopStateError(RuntimeError):
+    """The state file's place cannot be written: the latch could not survive a restart."""
+
+
+class EStopFile:
+    """The base's latch on disk: written on every change, read once at start.
+
+    The file is replaced atomically (a temporary file beside it, fsync,
+    rename), so a crash leaves the old state or the new one, never half of
+    one. :meth:`restore` gives the state to start in: engaged when the file
+    says so *or cannot be read* (garbled, unreadable), nothing when there is
+    no file yet (a first start; the state is written then, so a missing file
+    later means another place or a wiped disk, which the log says).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path).expanduser()
+
+    def check_writable(self) -> None:
+        """Create the folder and check that the file can be written there; EStopStateError says why not."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise EStopStateError(f"{self.path}: cannot write there ({exc.strerror or exc})") from None
+        problem = output_problem(self.path)
+        if problem:
+            raise EStopStateError(f"{self.path}: {problem}")
+
+    def restore(self, now_ns: int) -> tuple[EStop | None, str]:
+        """The state to start in (None: no file, released) and one line saying why."""
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return None, f"no e-stop state at {self.path}: a first start, released"
+        except OSError as exc:
+            return self._engaged(now_ns, f"unreadable ({exc.strerror or exc})"), f"e-stop state {self.path} unreadable: engaged"
+        try:
+            doc = json.loads(raw)
+            if not (isinstance(doc, dict) and doc.get("v") == STATE_VERSION and isinstance(doc.get("engaged"), bool)):
+                raise ValueError("not an e-stop state")
+            reason = str(doc.get("reason", ""))
+        except ValueError as exc:
+            return self._engaged(now_ns, f"garbled ({exc})"), f"e-stop state {self.path} garbled: engaged"
+        if not doc["engaged"]:
+            return None, f"e-stop state {self.path}: released"
+        return self._engaged(now_ns, reason), f"e-stop state {self.path}: engaged before the restart, still engaged"
+
+    @staticmethod
+    def _engaged(now_ns: int, why: str) -> EStop:
+        return EStop(now_ns, True, f"restored: {why}"[:MAX_LABEL_CHARS])
+
+    def save(self, state: EStop) -> None:
+        """Write ``state`` (raises OSError: the caller logs it; the latch in memory is unchanged)."""
+        doc = {"v": STATE_VERSION, "engaged": state.engaged, "stamp_ns": state.stamp_ns, "reason": state.reason}
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(doc, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        try:  # the rename itself, durable
+            fd = os.open(self.path.parent, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)

@@ -28,6 +28,14 @@ STATE_ODOM = "state/odom"
 HEALTH = "health"
 #: Queryables answering each running service's counters (dropped payloads per key): ``stats/<service>/<id>``.
 STATS = "stats"
+#: What an acting service holds, answered under its own identity: ``held/base/<id>/estop`` (the e-stop the
+#: base obeys), ``held/fusion/<id>/instruction`` (the instruction fusion drives by). ``reflexnav estop`` and
+#: ``say`` confirm from these alone, and the router's access-control list lets only the base and fusion
+#: answer them, so no other process (the router's own holder included) can confirm on their behalf.
+HELD = "held"
+#: Liveliness tokens of services that are ready (``ready/<service>/<id>``): a scorer once its model is loaded,
+#: the others once started; ``health/...`` says only that the process is alive.
+READY = "ready"
 
 #: Every data key of the design (health tokens excluded), in a stable order.
 ALL_KEYS: tuple[str, ...] = (
@@ -156,6 +164,29 @@ class Keys:
     def health_all(self) -> str:
         return self.key(f"{HEALTH}/**")
 
+    def held(self, service: str, instance: str, what: str) -> str:
+        """Where one running service answers with what it holds (``what``: ``estop``, ``instruction``)."""
+        self.health(service, instance)  # the same rules for the parts
+        return self.key(f"{HELD}/{service}/{instance}/{what}")
+
+    def held_by(self, service: str, what: str) -> str:
+        """What every running instance of ``service`` holds (a query's key)."""
+        return self.key(f"{HELD}/{service}/*/{what}")
+
+    @property
+    def held_all(self) -> str:
+        return self.key(f"{HELD}/**")
+
+    def ready(self, service: str, instance: str) -> str:
+        """Liveliness token of one service instance that is ready (like its health token)."""
+        self.health(service, instance)
+        rest = f"{READY}/{service}/{instance}"
+        return rest if self.wildcard else self.key(rest)
+
+    @property
+    def ready_all(self) -> str:
+        return self.key(f"{READY}/**")
+
     def stats(self, service: str, instance: str) -> str:
         """Where one running service instance answers with its counters (like its health token)."""
         self.health(service, instance)  # the same rules for the parts
@@ -165,6 +196,11 @@ class Keys:
     @property
     def stats_all(self) -> str:
         return self.key(f"{STATS}/**")
+
+
+def is_concrete(key: str) -> bool:
+    """Whether ``key`` names one key, not a set (no ``*``, ``**`` or ``$*`` in it)."""
+    return "*" not in key
 
 
 def key_matches(pattern: str, key: str) -> bool:

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from common.bus import Bus, TokenSet, ZenohBus
+from common.cliparse import EXIT_USAGE
 from common.estop import LatchedEStop
 from common.instruction import CurrentInstruction
 from common.keys import Keys
@@ -45,6 +46,9 @@ KNOWN_SERVICES = SERVICES + ("sim",)
 DEFAULT_LISTEN = DEFAULT_ENDPOINT
 #: Bytes of a child's output relayed at a time; a longer line is relayed in pieces, never lost.
 PUMP_CHUNK = 64 * 1024
+#: When a service dies while the system is still starting, how long the others that are still starting may take to
+#: either get ready or exit with their own reason (each scorer's hint when its weights are missing offline).
+STARTING_GRACE_S = 20.0
 #: Once told to stop (and its own children stopped), how long the router keeps routing while services are still
 #: connected to it, so that those stopping at the same moment get their last messages (the base's zero) through.
 ROUTER_DRAIN_S = 1.0
@@ -93,6 +97,50 @@ class LaunchPlan:
         if self.namespace:
             cmd += ["--namespace", self.namespace]
         return cmd + list(self.extra_args.get(name, ()))
+
+
+#: Entry-point group of the launch profiles services add (``reflexnav up --profile NAME``).
+PROFILES_GROUP = "reflexnav.profiles"
+
+
+@dataclass(frozen=True)
+class LaunchProfile:
+    """A named system for ``reflexnav up --profile NAME``: which services, with which arguments.
+
+    A service package registers one with an entry point in the ``reflexnav.profiles`` group (the
+    simulator's ``sim``), so ``common`` never needs to know the service's flags. ``--services``
+    and ``--args`` given with the profile still apply: the services replace the profile's, the
+    arguments come after its own (a later flag wins).
+    """
+
+    name: str
+    help: str
+    services: tuple[str, ...]
+    args: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+
+def registered_profiles() -> dict[str, LaunchProfile]:
+    """The launch profiles services registered, by name (a broken entry is skipped with a warning)."""
+    from importlib import metadata
+
+    found: dict[str, LaunchProfile] = {}
+    for ep in metadata.entry_points(group=PROFILES_GROUP):
+        try:
+            profile = ep.load()
+        except Exception as exc:  # a broken optional profile must not take `up` down
+            log.warning("cannot load launch profile %s (%s: %s)", ep.name, type(exc).__name__, exc)
+            continue
+        found[profile.name] = profile
+    return found
+
+
+def merge_args(*layers: dict[str, tuple[str, ...]]) -> dict[str, tuple[str, ...]]:
+    """Per-service arguments, each layer's after the previous ones'."""
+    out: dict[str, tuple[str, ...]] = {}
+    for layer in layers:
+        for name, words in layer.items():
+            out[name] = out.get(name, ()) + tuple(words)
+    return out
 
 
 def parse_extra_args(items: list[str]) -> dict[str, tuple[str, ...]]:
@@ -152,6 +200,8 @@ class Launcher:
         self.plan = plan
         self.children: dict[str, asyncio.subprocess.Process] = {}
         self._pumps: list[asyncio.Task[None]] = []
+        #: When every service started here became ready (loop time), once it has.
+        self.ready_at: float | None = None
 
     async def _spawn(self, name: str) -> None:
         # The router's own config and endpoints are not the children's: each child joins as a client.
@@ -191,26 +241,61 @@ class Launcher:
         if self._pumps:
             await asyncio.wait(self._pumps, timeout=1.0)
 
-    async def run(self, bus: Bus, stop: asyncio.Event) -> int:
+    async def run(self, bus: Bus, stop: asyncio.Event, ready: TokenSet | None = None, estop: LatchedEStop | None = None) -> int:
         for name in self.plan.services:
             await self._spawn(name)
         if not self.children:
             log.info("router only: no service started; Ctrl-C to stop")
         waits = {asyncio.create_task(p.wait()): name for name, p in self.children.items()}
         stopper = asyncio.create_task(stop.wait())
+        watcher = asyncio.create_task(self._announce_ready(ready, estop)) if ready is not None and self.children else None
         done, _ = await asyncio.wait([stopper, *waits], return_when=asyncio.FIRST_COMPLETED)
         status = 0
-        for task in done:
-            if task in waits:
-                name = waits[task]
-                log.error(
-                    "service exited unexpectedly, stopping the others",
-                    extra={"fields": {"service": name, "returncode": task.result()}},
-                )
-                status = 1
+        failed = [task for task in done if task in waits]
+        if failed:
+            status = 1
+            for task in failed:
+                log.error("service exited unexpectedly", extra={"fields": {"service": waits[task], "returncode": task.result()}})
+            if ready is not None and not self.ready_at and any(task.result() == EXIT_USAGE for task in failed):
+                # A mistake while starting (exit 2: no weights offline, a missing file): let every other service
+                # that is still starting get ready or fail with its own reason (each scorer its hint) first.
+                await self._let_starting_services_finish(ready, stop)
+            others = ",".join(n for n, p in self.children.items() if p.returncode is None) or "-"
+            log.error("stopping the others", extra={"fields": {"services": others}})
         stopper.cancel()
+        if watcher is not None:
+            watcher.cancel()
         await self.stop()
         return status
+
+    def _ready_names(self, ready: TokenSet) -> set[str]:
+        return {token.split("/")[-2] for token in ready.members}
+
+    async def _announce_ready(self, ready: TokenSet, estop: LatchedEStop | None) -> None:
+        """One line once every service started here is ready (a scorer: its model loaded), and the e-stop if engaged."""
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        wanted = set(self.children)
+        while not wanted <= self._ready_names(ready):
+            await asyncio.sleep(0.1)
+        self.ready_at = loop.time()
+        log.info(f"system ready: {', '.join(self.plan.services)} ({self.ready_at - t0:.1f} s)")
+        if estop is not None and estop.engaged:
+            state = estop.state
+            log.warning(
+                "the e-stop is engaged: the robot holds still; `reflexnav estop --release` to drive",
+                extra={"fields": {"reason": repr(state.reason if state else "")}},
+            )
+
+    async def _let_starting_services_finish(self, ready: TokenSet, stop: asyncio.Event) -> None:
+        """Until every child has either exited or become ready (at most ``STARTING_GRACE_S``, or Ctrl-C)."""
+        deadline = asyncio.get_running_loop().time() + STARTING_GRACE_S
+        while not stop.is_set() and asyncio.get_running_loop().time() < deadline:
+            ready_names = self._ready_names(ready)
+            starting = [n for n, p in self.children.items() if p.returncode is None and n not in ready_names]
+            if not starting:
+                return
+            await asyncio.sleep(0.1)
 
 
 class RouterUnavailable(RuntimeError):
@@ -257,12 +342,14 @@ async def up(plan: LaunchPlan, options: BusOptions | None = None, config: Any = 
     try:
         # Hold the latched state for late joiners, whoever else is alive.
         CurrentInstruction(bus)
-        LatchedEStop(bus)
+        estop = LatchedEStop(bus)
         own = keys.health("launcher", instance_id())
         bus.declare_token(own)
+        bus.declare_token(keys.ready("launcher", instance_id()))
         clients = bus.watch_tokens(keys.health_all)
+        ready = bus.watch_tokens(keys.ready_all, resync_s=1.0)
         log.info("router up", extra={"fields": {"listen": plan.listen, "services": ",".join(plan.services)}})
-        status = await Launcher(plan).run(bus, stop)
+        status = await Launcher(plan).run(bus, stop, ready, estop)
         await _drain(clients, own, ROUTER_DRAIN_S)
         return status
     finally:

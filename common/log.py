@@ -1,7 +1,7 @@
 """Structured logging for every service.
 
-One line per event: ``time level service message key=value ...`` (or one JSON
-object per line with ``--log-format json``). Extra context goes in
+One line per event: ``date time level service message key=value ...`` (or
+one JSON object per line with ``--log-format json``). Extra context goes in
 ``extra={"fields": {...}}``; :class:`RateLimitedLog` keeps a flood of bad input
 from flooding the log.
 """
@@ -17,7 +17,7 @@ import threading
 import time
 from typing import Mapping
 
-_FMT_TIME = "%H:%M:%S"
+_FMT_TIME = "%Y-%m-%d %H:%M:%S"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 LOG_FORMATS = ("text", "json")
 
@@ -78,10 +78,19 @@ def log_options(args: argparse.Namespace, env: Mapping[str, str] | None = None) 
     return level, fmt
 
 
+#: Set when the log is not a terminal (`reflexnav up`'s prefixed output, a container's log): no colour codes from
+#: zenoh's own log, no progress bars from the model hub's downloads and transformers' loading, which would
+#: garble line-by-line output. A value already set wins.
+PLAIN_OUTPUT_ENV = {"NO_COLOR": "1", "HF_HUB_DISABLE_PROGRESS_BARS": "1", "TQDM_DISABLE": "1"}
+
+
 def setup_logging(level: str = "INFO", fmt: str = "text") -> None:
-    """Configure the root logger once, at a process's edge (``__main__``)."""
+    """Configure the root logger once, at a process's edge (``__main__``), before any heavy import."""
     if fmt not in ("text", "json"):
         raise ValueError(f"log format must be 'text' or 'json', got {fmt!r}")
+    if not sys.stderr.isatty():
+        for name, value in PLAIN_OUTPUT_ENV.items():
+            os.environ.setdefault(name, value)
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_JsonFormatter() if fmt == "json" else _TextFormatter())
     root = logging.getLogger()

@@ -45,6 +45,7 @@ from common.keys import CMD_INSTRUCTION, FRAMES_EQUIRECT, Keys
 from common.log import RateLimitedLog
 from common.messages import Detections, Frame, Instruction, MessageError, Scores
 from common.sectors import normalize, sector_yaws
+from common.service import declare_ready, instance_id
 
 
 #: Exit status of a scorer whose model cannot be loaded (no weights offline, a missing file).
@@ -147,10 +148,13 @@ async def run_scorer(
     ``stats.failed``; the loop goes on with the next frame.
 
     With ``service`` (the scorer's name, ``clip``/``detic``), replicas of it
-    split the robots between them: see :class:`ReplicaShare`.
+    split the robots between them (see :class:`ReplicaShare`), and the
+    service is declared ready here: its model is loaded, it scores.
     """
     loop = _Scorer(bus, model, scores_key, detections_key, n_split, log, stats if stats is not None else ScorerStats())
     share = ReplicaShare(bus, service, log) if service else None
+    if service:
+        declare_ready(bus, service)
     frames = bus.subscribe_latest(bus.keys.frames_equirect, Frame.decode)
     cap = RateCap(max_rate_hz, bus.clock)
     def ours(batch: dict[str, Received[Frame]]) -> dict[str, Received[Frame]]:
@@ -187,8 +191,6 @@ class ReplicaShare:
     """
 
     def __init__(self, bus: Bus, service: str, log: logging.Logger) -> None:
-        from common.service import instance_id
-
         self.me = bus.keys.health(service, instance_id())
         self.tokens = bus.watch_tokens(bus.keys.replicas(service), resync_s=RESYNC_S)
         self._log = log
@@ -238,7 +240,8 @@ class _Scorer:
         self.n_split = n_split
         self.stats = stats
         self.yaws = tuple(sector_yaws(n_split).tolist())
-        self.instructions = CurrentInstruction(bus)
+        self.instructions = CurrentInstruction(bus, serve=False)  # a scorer asks, never answers (authority)
+        bus.reports["instruction"] = self.instructions.held_ids  # ... and says which id it scores for, in its stats
         self.warn = RateLimitedLog(log)
         #: The instruction text whose embedding the model holds.
         self.prepared: str | None = None

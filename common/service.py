@@ -8,7 +8,10 @@ and ``async def main(settings, bus)``; its ``__main__.py`` calls
   ``--log-format``) and their environment variables;
 * the zenoh session (a client of ``reflexnav up``'s router unless told
   otherwise), retried until the router is there;
-* the liveliness token ``health/<service>/<instance>`` while running;
+* the liveliness token ``health/<service>/<instance>`` while running, and
+  ``ready/<service>/<instance>`` once it is ready: at once, or, for a
+  service whose start takes a while (a scorer loading its model), when it
+  calls :func:`declare_ready`;
 * shutdown on SIGINT/SIGTERM: ``main`` is cancelled (its ``finally`` blocks
   run, e.g. the base commanding zero), the session is closed, and if that
   takes longer than ``shutdown_timeout_s`` the process exits anyway, so it
@@ -67,11 +70,28 @@ def parse_service_args(
     try:
         settings = settings_cls.from_args(args, env_prefix=f"REFLEXNAV_{name.upper()}_")
         bus_options = bus_options_from_args(args)
+        settings.check_places(bus_options.namespace)
         config = zenoh_config(bus_options)
         args.log_level, args.log_format = log_options(args)
     except (SettingsError, BusConfigError, ValueError) as exc:
         usage_error(parser.prog, str(exc))
     return settings, bus_options, config, args
+
+
+def stats_of(bus: Bus) -> dict[str, Any]:
+    """A service's ``stats/<service>/<id>`` answer: dropped payloads per key, shared memory, and its reports."""
+    out: dict[str, Any] = {"dropped": dict(bus.dropped), "shm": bus.shm_counts()}
+    for name, report in list(bus.reports.items()):
+        try:
+            out[name] = report()
+        except Exception as exc:  # noqa: BLE001 (a report must never break the answer)
+            out[name] = f"{type(exc).__name__}"
+    return out
+
+
+def declare_ready(bus: Bus, name: str) -> None:
+    """Announce that service ``name`` (this process) is ready: ``ready/<name>/<instance>`` until the bus closes."""
+    bus.declare_token(bus.keys.ready(name, instance_id()))
 
 
 def run_service(
@@ -80,12 +100,17 @@ def run_service(
     main: Main,
     argv: Sequence[str] | None = None,
     description: str | None = None,
+    *,
+    ready_at_start: bool = True,
 ) -> int:
-    """Entry point of ``python -m services.<name>``; returns the exit status."""
+    """Entry point of ``python -m services.<name>``; returns the exit status.
+
+    ``ready_at_start=False``: ``main`` calls :func:`declare_ready` itself once it is (a scorer, its model loaded).
+    """
     settings, bus_options, config, args = parse_service_args(name, settings_cls, argv, description)
     setup_logging(args.log_level, args.log_format)
     init_zenoh_log()
-    return _run(serve(name, settings, main, bus_options, config))
+    return _run(serve(name, settings, main, bus_options, config, ready_at_start=ready_at_start))
 
 
 def _run(coro: Awaitable[int]) -> int:
@@ -96,7 +121,9 @@ def _run(coro: Awaitable[int]) -> int:
     return uvloop.run(coro)  # type: ignore[arg-type]
 
 
-async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptions, config: Any = None) -> int:
+async def serve(
+    name: str, settings: Settings, main: Main, bus_options: BusOptions, config: Any = None, *, ready_at_start: bool = True
+) -> int:
     """Run ``main`` on a zenoh bus until it returns or a signal arrives."""
     slog = logging.getLogger(name)
     loop = asyncio.get_running_loop()
@@ -133,8 +160,10 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
     try:
         async with bus:
             bus.declare_token(keys.health(name, instance_id()))
+            if ready_at_start:
+                declare_ready(bus, name)
             stats_key = keys.stats(name, instance_id())
-            bus.serve(stats_key, lambda: [(stats_key, msgpack.packb({"dropped": dict(bus.dropped), "shm": bus.shm_counts()}))])
+            bus.serve(stats_key, lambda: [(stats_key, msgpack.packb(stats_of(bus)))])
             slog.info("started", extra={"fields": {"mode": bus_options.mode, "bus": where, "ns": keys.namespace or "-"}})
             await main(settings, bus)
             slog.info("finished")
@@ -149,7 +178,7 @@ async def serve(name: str, settings: Settings, main: Main, bus_options: BusOptio
         return 1
 
 
-def service_main(name: str, settings_cls: type[Settings], main: Main, doc: str | None) -> None:
+def service_main(name: str, settings_cls: type[Settings], main: Main, doc: str | None, *, ready_at_start: bool = True) -> None:
     """What a service's ``__main__.py`` calls.
 
     Once the service has stopped (its bus closed, the robot told zero), the
@@ -157,7 +186,7 @@ def service_main(name: str, settings_cls: type[Settings], main: Main, doc: str |
     (a Detic band takes seconds on a CPU) would otherwise hold the exit until
     it ends, as Python joins those threads at shutdown.
     """
-    status = run_service(name, settings_cls, main, description=doc)
+    status = run_service(name, settings_cls, main, description=doc, ready_at_start=ready_at_start)
     logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()

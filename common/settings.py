@@ -137,6 +137,10 @@ class Settings:
     def check(self) -> None:
         """Rules across fields; subclasses override and raise SettingsError."""
 
+    def check_places(self, namespace: str) -> None:
+        """What the settings name outside the process (a file to write), checked once the robot namespace is
+        known, before the service connects; subclasses override and raise SettingsError naming the setting."""
+
     def replace(self, **changes: Any) -> Self:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
 

@@ -154,7 +154,12 @@ def bus_options_from_args(
     env = os.environ if env is None else env
     defaults = defaults or BusOptions()
     given_connect = getattr(args, "connect", None)
-    connect = tuple(given_connect) if given_connect else _split(env.get("REFLEXNAV_CONNECT"))
+    # REFLEXNAV_CONNECT is the --connect flag's variable: a command without the flag (`reflexnav up`, whose
+    # router would otherwise dial the address a shell exported for the client commands, often its own) ignores it.
+    connect = (
+        tuple(given_connect) if given_connect
+        else _split(env.get("REFLEXNAV_CONNECT")) if hasattr(args, "connect") else None
+    )  # fmt: skip
     listen = tuple(args.listen) if args.listen else _split(env.get("REFLEXNAV_LISTEN"))
     mode = getattr(args, "zenoh_mode", None) or env.get("REFLEXNAV_ZENOH_MODE") or defaults.mode
     config_file = args.zenoh_config or env.get("REFLEXNAV_ZENOH_CONFIG") or None
@@ -188,6 +193,38 @@ def zenoh_reason(exc: BaseException) -> str:
     if match:
         text = match.group(1)
     return " ".join(text.replace("\\n", " ").split())
+
+
+def unreachable_hint(config: Any, probe_s: float = 0.5) -> str:
+    """What to check when a client could not open its session with ``config``, in a few words.
+
+    A plain ``tcp/`` endpoint that accepts a TCP connection all the same is
+    not a plain zenoh router: most likely a secured one, which takes only
+    ``tls/`` (one quick connection attempt per endpoint tells).
+    """
+    import socket
+
+    try:
+        endpoints = json.loads(config.get_json("connect/endpoints"))
+    except Exception:  # noqa: BLE001 (only a hint)
+        endpoints = []
+    if isinstance(endpoints, dict):  # per-mode endpoints
+        endpoints = [e for v in endpoints.values() if isinstance(v, list) for e in v]
+    endpoints = [e for e in endpoints if isinstance(e, str)]
+    for ep in endpoints:
+        match = re.match(r"^tcp/\[?([^\]]+?)\]?:(\d+)$", ep.split("#")[0])
+        if not match:
+            continue
+        try:
+            with socket.create_connection((match.group(1), int(match.group(2))), timeout=probe_s):
+                pass
+        except OSError:
+            continue
+        return (f"something listens at {ep[4:]} but is not a plain tcp zenoh router: a secured router takes only "
+                "tls/ endpoints, with this process's certificate (docs/deploy.md)")  # fmt: skip
+    if endpoints and all(e.startswith(("tls/", "quic/")) for e in endpoints):
+        return "is the router running there, and does it accept this certificate? (RUST_LOG=warn shows zenoh's reason)"
+    return "is `reflexnav up` (or a zenoh router) running?"
 
 
 def zenoh_config(opts: BusOptions) -> Any:

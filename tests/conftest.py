@@ -9,6 +9,21 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _state_home(tmp_path_factory):
+    """Each module's processes keep their state (the base's e-stop latch) in a folder of their own, never in ~."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("XDG_STATE_HOME", str(tmp_path_factory.mktemp("state")))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(autouse=True)
+def _test_state_home(tmp_path, monkeypatch, _state_home):
+    """And each test's its own: an e-stop one test leaves engaged never holds the next test's base."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+
+
 @pytest.fixture(params=["memory", "zenoh"])
 async def bus_pair(request):
     """Two connected buses: the in-memory fake, then real zenoh peers on loopback."""

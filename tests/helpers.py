@@ -103,6 +103,34 @@ async def put_until(put: Callable[[], None], received: Callable[[], Awaitable[ob
                 raise AssertionError(f"nothing received within {timeout} s") from None
 
 
+def write_recording(path: Path, messages: Sequence[tuple[str, bytes]], *, crcs: bool = True, step_ns: int = 10_000_000) -> Path:
+    """An MCAP file of ``(key, payload)`` messages ``step_ns`` apart, as ``reflexnav record`` writes it.
+
+    ``crcs=False``: the same messages through mcap's writer with every CRC off, as a writer that computes none.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    from services.recorder.mcapio import McapRecorder
+
+    t0 = time.time_ns()
+    with open(path, "wb") as f:
+        if crcs:
+            recorder = McapRecorder(f)
+            for i, (key, payload) in enumerate(messages):
+                recorder.add(key, t0 + i * step_ns, payload)
+            recorder.finish()
+            return path
+        writer = Writer(f, compression=CompressionType.NONE, enable_crcs=False, enable_data_crcs=False)
+        writer.start(profile="reflexnav", library="test")
+        channels: dict[str, int] = {}
+        for i, (key, payload) in enumerate(messages):
+            if key not in channels:
+                channels[key] = writer.register_channel(topic=key, message_encoding="raw", schema_id=0)
+            writer.add_message(channels[key], log_time=t0 + i * step_ns, data=payload, publish_time=t0 + i * step_ns)
+        writer.finish()
+    return path
+
+
 class Proc:
     """A subprocess (a service or ``reflexnav up``) that is always reaped."""
 
@@ -211,16 +239,26 @@ async def score_from(scores: Any, wanted_seq: int) -> Scores:
             return got.msg
 
 
-async def hold_instruction(bus: Bus, instruction: Instruction, timeout: float = 20.0) -> None:
-    """Send ``instruction`` and return once a holder answers queries with it (the service holds it)."""
+async def hold_instruction(bus: Bus, instruction: Instruction, service: str, timeout: float = 20.0) -> None:
+    """Send ``instruction`` until ``service`` holds it: fusion says so on ``held/fusion/*/instruction``, a scorer
+    (which answers no instruction query) in its ``stats/<service>/<id>`` report."""
+    import msgpack
+
     key = bus.keys.cmd_instruction
-    bus.put(key, instruction, Traffic.CONTROL)
     deadline = time.monotonic() + timeout
     while True:
-        held = await bus.query(key, Instruction.decode, timeout_s=1.0)
-        if any(r.msg.id == instruction.id for r in held):
+        bus.put(key, instruction, Traffic.CONTROL)
+        if service == "fusion":
+            held = [r.msg.id for r in await bus.query(bus.keys.held_by("fusion", "instruction"), Instruction.decode, 1.0)]
+        else:
+            held = []
+            for _, payload in await bus.query_raw(bus.keys.key(f"stats/{service}/*"), 1.0):
+                report = msgpack.unpackb(payload).get("instruction") or {}
+                held += [i for i in report.values() if isinstance(i, int)]
+        if instruction.id in held:
             return
-        assert time.monotonic() < deadline, f"the service never took instruction {instruction.id}"
+        assert time.monotonic() < deadline, f"{service} never took instruction {instruction.id}"
+        await asyncio.sleep(0.05)
 
 
 async def wait_alive(bus: Bus, name: str, proc: "Proc", timeout: float = 30.0) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import re
 import signal
 import sys
 import time
@@ -156,13 +157,13 @@ async def test_base_subprocess_watchdog_estop_and_sigterm():
             # The same through `reflexnav estop`, which confirms with the holders (the base).
             t_cli = time.monotonic()
             rc, out = await reflexnav(port, "estop", "--reason", "from the test")
-            assert rc == 0 and "e-stop engaged (held by 1 process)" in out, out
+            assert rc == 0 and re.search(r"e-stop engaged \(held by base \S+\)", out), out
             first = await ros.first(t_cli, lambda s: s.zero, "zero after reflexnav estop")
             held = await observe(ros, 0.5, first.t)
             assert len(held) >= 5 and all(s.zero for s in held)
             t_cli = time.monotonic()
             rc, out = await reflexnav(port, "estop", "--release")
-            assert rc == 0 and "e-stop released (held by 1 process)" in out, out
+            assert rc == 0 and re.search(r"e-stop released \(held by base \S+\)", out), out
             await ros.first(t_cli, lambda s: not s.zero, "moving after reflexnav estop --release")
 
             # SIGTERM while commands flow: the last word on the ROS key is zero.
@@ -185,11 +186,26 @@ async def wait_for_alive(bus, base: Proc, timeout: float = 30.0) -> None:
     await wait_alive(bus, "base", base, timeout)
 
 
-async def test_reflexnav_estop_says_so_when_no_holder_confirms():
+async def test_reflexnav_estop_says_so_when_the_base_does_not_confirm():
     port = free_port()
     async with router_bus(port):  # a router, but no base, fusion or launcher holding the e-stop
         rc, out = await reflexnav(port, "estop", "--timeout-s", "0.3")
-    assert rc == 1 and "no service confirmed it" in out, out
+    assert rc == 1 and "the base did not confirm it" in out, out
+
+
+async def test_reflexnav_estop_and_say_confirm_only_from_the_acting_service():
+    """Another holder of cmd/estop or cmd/instruction (the router's own, any peer) is no confirmation."""
+    from common.estop import LatchedEStop
+    from common.instruction import CurrentInstruction
+
+    port = free_port()
+    async with router_bus(port) as router:
+        LatchedEStop(router)  # the holders `reflexnav up` keeps for late joiners: they confirm nothing
+        CurrentInstruction(router)
+        rc, out = await reflexnav(port, "estop", "--timeout-s", "0.5")
+        assert rc == 1 and "the base did not confirm it" in out, out
+        rc, out = await reflexnav(port, "say", "--timeout-s", "0.5", "go")
+        assert rc == 1 and "fusion did not confirm it" in out, out
 
 
 def test_reflexnav_estop_flags(capsys):

@@ -98,7 +98,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_clip):
             assert out.has("model loaded") and out.has("input=32x32")
 
             # 2. Instruction 2: once the service holds it, every frame after is scored for it.
-            await hold_instruction(bus, Instruction(id=2, text="Find the red sofa", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=2, text="Find the red sofa", stamp_ns=time.time_ns()), "clip")
             boundary = seq + 1
 
             async def score_after_boundary() -> Scores:
@@ -194,3 +194,21 @@ async def test_weights_that_are_not_there_end_the_service_with_status_2_and_how_
         text = offline.output()
     assert "cannot load the CLIP model" in text and "without network access" in text
     assert "timm/vit_base_patch32_clip_224.openai" in text and "Traceback" not in text
+
+
+async def test_an_unreachable_hub_is_asked_once_not_retried_for_a_minute(tmp_path):
+    """No network and weights named by hub tag, not cached: one quick probe, then the hint and exit 2 (no retries)."""
+    closed = free_port()  # nothing listens: the probe is refused at once
+    port = free_port()
+    env = {"HF_HUB_OFFLINE": "0", "TRANSFORMERS_OFFLINE": "0", "HF_ENDPOINT": f"http://127.0.0.1:{closed}",
+           "HF_HOME": str(tmp_path / "hf")}  # fmt: skip
+    async with router_bus(port):
+        t0 = time.monotonic()
+        proc = Proc.service("clip", port, "--clip-pretrained", "openai", env=env)
+        rc = await asyncio.to_thread(proc.wait, 120.0)
+        took = time.monotonic() - t0
+    out = proc.output()
+    assert rc == 2, out
+    assert "the model hub cannot be reached: loading weights from the local cache only" in out, out
+    assert "cannot load the CLIP model" in out and "Traceback" not in out, out
+    print(f"\nunreachable hub to exit 2: {took:.1f} s")

@@ -260,7 +260,7 @@ async def test_detic_service_scores_a_band_over_zenoh_with_the_sentence_rule(det
             await wait_for(lambda: out.has("models loaded") or not proc.alive(), 240.0, "the Detic service loaded")
             assert proc.alive(), out.text()[-3000:]
             instruction = Instruction(id=7, text="Please look at the microwave oven", stamp_ns=time.time_ns())
-            await hold_instruction(bus, instruction)
+            await hold_instruction(bus, instruction, "detic")
             # One band at a time, each given time to be scored (seconds on a shared CPU), so that nothing is
             # in flight when the service is stopped: a band still being detected would outlast its shutdown.
             s = None

@@ -92,7 +92,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
                 assert 0.0 <= x0 < W and x0 <= x1 <= x0 + H and 0.0 <= y0 <= y1 <= H
 
             # 2. Instruction 2: once the service holds it, every frame after is scored for it.
-            await hold_instruction(bus, Instruction(id=2, text="Go to the sofa", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=2, text="Go to the sofa", stamp_ns=time.time_ns()), "detic")
             boundary = seq + 1
 
             async def score_after_boundary() -> Scores:
@@ -106,7 +106,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             assert s.instruction_id == 2
 
             # 3. The empty instruction means stop: frames that come while it holds are not scored.
-            await hold_instruction(bus, Instruction(id=3, text="", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=3, text="", stamp_ns=time.time_ns()), "detic")
             stop_from = seq + 1
             window_end = time.monotonic() + STOP_WINDOW_S
             stopped = []
@@ -121,7 +121,7 @@ async def test_frames_in_scores_out_new_instruction_and_bad_frames(tiny_owlvit):
             ]
 
             # ... and the next instruction is scored again, from its first frame on.
-            await hold_instruction(bus, Instruction(id=4, text="Find the toilet", stamp_ns=time.time_ns()))
+            await hold_instruction(bus, Instruction(id=4, text="Find the toilet", stamp_ns=time.time_ns()), "detic")
             boundary = seq + 1
             s = await put_until(lambda: bus.put(keys.frames_equirect, next_frame()), score_after_boundary, 30.0)
             assert s.instruction_id == 4

@@ -14,11 +14,12 @@ import time
 import pytest
 
 from common.bus import MemoryBus, MemoryNetwork
+from common.clock import FakeClock
 from common.estop import MAX_SKEW_NS, LatchedEStop
 from common.messages import MAX_STAMP_NS, EStop, Velocity
 from services.base.safety import Twist
 from services.base.service import Settings, main
-from tests.helpers import memory_pair, reflexnav_cli, wait_for
+from tests.helpers import memory_pair, put_until, reflexnav_cli, wait_for
 
 def stamp(offset_ns: int = 0) -> int:
     return max(0, min(MAX_STAMP_NS, time.time_ns() + offset_ns))
@@ -43,9 +44,8 @@ async def test_a_wild_release_never_frees_and_the_operator_still_can(bus_pair, w
     a, b = bus_pair
     latch = LatchedEStop(b)
     engage = EStop(stamp(), True, "operator")
-    await asyncio.sleep(0.05)
-    a.put(a.keys.cmd_estop, engage)
-    await holds(latch, engage)
+    # zenoh routes the subscription asynchronously: engage (again) until it is held
+    await put_until(lambda: a.put(a.keys.cmd_estop, engage), lambda: holds(latch, engage))
     a.put(a.keys.cmd_estop, EStop(wild(), False, "rogue"))
     await wait_for(lambda: latch.refused >= 1, 5.0, "the wild release refused")
     assert latch.engaged
@@ -59,11 +59,9 @@ async def test_a_wild_release_never_frees_and_the_operator_still_can(bus_pair, w
 async def test_an_engage_with_any_stamp_holds_even_after_a_future_release(bus_pair, wild):
     a, b = bus_pair
     latch = LatchedEStop(b)
-    await asyncio.sleep(0.05)
     # The old rule ("newest stamp wins") let a release stamped ahead outrank every later engage.
     ahead = EStop(stamp(4 * 10**9), False, "early release")  # within the skew bound: taken
-    a.put(a.keys.cmd_estop, ahead)
-    await holds(latch, ahead)
+    await put_until(lambda: a.put(a.keys.cmd_estop, ahead), lambda: holds(latch, ahead))  # once the route is up
     engage = EStop(wild(), True, "operator")
     a.put(a.keys.cmd_estop, engage)
     await holds(latch, engage)  # honoured at once, whatever its stamp
@@ -135,8 +133,8 @@ async def test_the_base_holds_the_robot_still_whatever_the_engage_says(engage_st
 
 @pytest.mark.zenoh
 async def test_say_and_estop_survive_hostile_holders():
-    """A peer answering with an instruction id of 2^63 − 1 and a release stamped 2^63 − 1 crashes neither command."""
-    
+    """A peer answering with an instruction id of 2^63 − 1 and a release stamped 2^63 − 1 locks neither command out."""
+    from common.instruction import CurrentInstruction
     from common.messages import MAX_SEQ, Instruction
     from tests.helpers import endpoint, free_port, router_bus
 
@@ -148,16 +146,77 @@ async def test_say_and_estop_survive_hostile_holders():
         ]
         bus.serve(bus.keys.cmd_instruction, lambda: hostile[:1])
         bus.serve(bus.keys.cmd_estop, lambda: hostile[1:])
-        honest = LatchedEStop(bus)  # as the base holds it
+        honest = LatchedEStop(bus)  # as the base holds it, and confirms it
+        bus.serve_held(bus.keys.held("base", "test-1", "estop"), honest.sub)
+        driven = CurrentInstruction(bus)  # as fusion holds it, and confirms it
+        bus.serve_held(bus.keys.held("fusion", "test-1", "instruction"), driven.sub)
 
         async def cli(*args: str):
             return await reflexnav_cli(*args, "--connect", endpoint(port))
 
-        rc, out, err = await cli("say", "Go to the kitchen")
-        assert rc == 1 and "Traceback" not in err and "largest there is" in err, err
+        for words in (["Go to the kitchen"], ["--stop"]):  # the operator's next say, and say --stop, take effect
+            rc, out, err = await cli("say", *words)
+            assert rc == 0 and "Traceback" not in err and "(held by fusion test-1)" in out, (out, err)
+            said = int(out.split()[1].rstrip(":"))
+            assert driven.current() is not None and driven.current().id == said < MAX_SEQ
+        assert driven.current().is_stop
         rc, out, err = await cli("estop", "--reason", "test")
-        assert rc == 0 and "Traceback" not in err and "engaged" in out, (out, err)
+        assert rc == 0 and "Traceback" not in err and "engaged (held by base test-1)" in out, (out, err)
         assert honest.engaged
         rc, out, err = await cli("estop", "--release")
         assert rc == 0 and "released" in out, (out, err)
         assert not honest.engaged
+
+
+async def test_an_answered_release_never_replaces_an_engage_held_since_the_question():
+    """A holder's answer may predate what reached this one while it asked: its release must not free the robot."""
+    net = MemoryNetwork()
+    async with MemoryBus(net) as a, MemoryBus(net) as b:
+        fetched = asyncio.Event()
+        spawn = b.spawn
+
+        def tracked(coro) -> None:  # the start-up fetch is the one task LatchedEStop spawns: know when it is done
+            async def run() -> None:
+                try:
+                    await coro
+                finally:
+                    fetched.set()
+
+            spawn(run())
+
+        b.spawn = tracked  # type: ignore[method-assign]
+        late = LatchedEStop(b)  # starts (serving, as the base and fusion do) and asks the live holders
+        engage = EStop(stamp(), True, "operator")
+        release = EStop(stamp(), False, "an older release")
+
+        def stale_holder() -> list[tuple[str, bytes]]:
+            # Asked after the late joiner's own answer was taken: the operator's engage reaches it now,
+            # while this holder still answers with the release it held before.
+            a.put(a.keys.cmd_estop, engage)
+            return [(a.keys.cmd_estop, release.encode())]
+
+        a.serve(a.keys.cmd_estop, stale_holder)
+        await asyncio.wait_for(fetched.wait(), 5.0)
+        assert late.state == engage and late.engaged
+
+
+async def test_the_release_skew_bound_is_five_seconds():
+    """docs/design.md and common/estop.py document 5 s: a release 5 s off is taken, 5 s and 1 ns off is refused."""
+    clock = FakeClock()
+    net = MemoryNetwork()
+    async with MemoryBus(net, clock=clock) as a, MemoryBus(net, clock=clock) as b:
+        latch = LatchedEStop(b)  # the default bound
+        key = a.keys.cmd_estop
+        now = clock.time_ns()
+        a.put(key, EStop(now, True, "operator"))  # the memory bus delivers at once, on this thread
+        assert latch.engaged
+        a.put(key, EStop(now + 5_000_000_001, False, "just ahead of the bound"))
+        a.put(key, EStop(now - 5_000_000_001, False, "just behind the bound"))
+        a.put(key, EStop(now + 50_000_000_000, False, "50 s ahead"))
+        assert latch.refused == 3 and latch.engaged
+        a.put(key, EStop(now + 5_000_000_000, False, "5 s ahead"))
+        assert latch.refused == 3 and not latch.engaged
+        a.put(key, EStop(now, True, "operator"))
+        a.put(key, EStop(now - 5_000_000_000, False, "5 s behind"))
+        assert latch.refused == 3 and not latch.engaged
+    assert MAX_SKEW_NS == 5_000_000_000

@@ -52,7 +52,7 @@ async def fusion_running(*args: str):
 
 async def test_detic_only_with_one_object_drives_toward_its_sector():
     async with fusion_running("--fusion-mode", "detic") as (bus, commands, proc):
-        await hold_instruction(bus, Instruction(id=1, text="Check the microwave oven", stamp_ns=time.time_ns()))
+        await hold_instruction(bus, Instruction(id=1, text="Check the microwave oven", stamp_ns=time.time_ns()), "fusion")
         player = asyncio.create_task(play(bus, 1, ONE_OBJECT_IN_SECTOR_3))
         try:
             async with asyncio.timeout(30.0):
@@ -70,7 +70,7 @@ async def test_detic_only_with_one_object_drives_toward_its_sector():
 
 async def test_every_sector_tied_commands_zero_and_says_so():
     async with fusion_running("--fusion-mode", "detic") as (bus, commands, proc):
-        await hold_instruction(bus, Instruction(id=1, text="Check the microwave oven", stamp_ns=time.time_ns()))
+        await hold_instruction(bus, Instruction(id=1, text="Check the microwave oven", stamp_ns=time.time_ns()), "fusion")
         player = asyncio.create_task(play(bus, 1, (1.0,) * 8))  # every sector empty: no preference
         out = LineReader(proc)
         try:
@@ -87,7 +87,7 @@ async def test_every_sector_tied_commands_zero_and_says_so():
 
 async def test_shutdown_ends_with_a_zero_that_says_idle_not_estop():
     async with fusion_running() as (bus, commands, proc):
-        await hold_instruction(bus, Instruction(id=1, text="go", stamp_ns=time.time_ns()))
+        await hold_instruction(bus, Instruction(id=1, text="go", stamp_ns=time.time_ns()), "fusion")
         await commands.next(timeout=30.0)  # it runs
         proc.signal(signal.SIGTERM)
         assert proc.wait(10.0) == 0
@@ -97,3 +97,28 @@ async def test_shutdown_ends_with_a_zero_that_says_idle_not_estop():
                 got.append((await commands.next(timeout=1.0)).msg)
     last = got[-1]
     assert last.is_zero and last.reason == "idle"  # an e-stop zero would say "estop"
+
+
+def test_a_flapping_decision_is_logged_once_per_interval(caplog):
+    """At an obstacle's edge the decision flips track/blocked at the control rate: a few lines, not one per flip."""
+    from services.fusion.controller import Decision
+    from services.fusion.service import DecisionLog
+
+    changes = DecisionLog(interval_s=60.0)
+    track = Decision(Velocity(1, 0.3, 0.0, 0.0, reason="track"))
+    blocked = Decision(Velocity(1, 0.0, 0.0, 0.1, reason="blocked"), note="obstacle ahead: linear speed zeroed")
+    with caplog.at_level("INFO", logger="fusion"):
+        for _ in range(100):  # 10 s of flapping at 10 Hz
+            changes.note(blocked)
+            changes.note(blocked)  # the same decision again: no change, no line
+            changes.note(track)
+    warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "obstacle ahead" in warnings[0].getMessage()
+    assert len(caplog.records) == 2  # the first of each kind
+    fallback = Decision(Velocity(1, 0.3, 0.0, 0.0, mode="all:detic", reason="track"), note="clip stale, falling back to detic")
+    estop = Decision(Velocity(1, 0.0, 0.0, 0.0, reason="estop"), note="e-stop engaged")
+    with caplog.at_level("INFO", logger="fusion"):
+        for _ in range(3):  # every other change is logged each time, however often
+            changes.note(fallback)
+            changes.note(estop)
+    assert [r.getMessage() for r in caplog.records[2:]] == ["clip stale, falling back to detic", "e-stop engaged"] * 3

@@ -16,7 +16,7 @@ import pytest
 
 from common import keys
 from common.messages import MESSAGE_FOR_KEY, Scores, Velocity
-from tests.helpers import Proc, client_bus, endpoint, free_port, processes_with, wait_for
+from tests.helpers import LineReader, Proc, client_bus, endpoint, free_port, processes_with, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -97,7 +97,7 @@ async def test_say_is_confirmed_and_status_lists_services(system):
     ep = endpoint(port)
     said = subprocess.run(reflexnav("say", "--connect", ep, "Go", "to", "the", "kitchen"), capture_output=True, text=True, timeout=30)
     assert said.returncode == 0, said.stderr
-    assert "'Go to the kitchen'" in said.stdout and "held by" in said.stdout
+    assert "'Go to the kitchen'" in said.stdout and "(held by fusion " in said.stdout
     status = subprocess.run(reflexnav("status", "--connect", ep, "--duration-s", "1"), capture_output=True, text=True, timeout=30)
     assert status.returncode == 0, status.stderr
     for name in SERVICES + ["launcher"]:
@@ -114,7 +114,7 @@ async def test_say_is_confirmed_and_status_lists_services(system):
 
 def shm_counts(status: str) -> dict[str, tuple[int, int, int]]:
     """``reflexnav status``'s shared-memory column: service -> (written, fallen back to the network, received)."""
-    line = re.compile(r"\n  (?P<service>\w+) +\S+ +out (?P<out>\d+), fallback (?P<net>\d+), in (?P<got>\d+)")
+    line = re.compile(r"\n  (?P<service>\w+) +\S+ +(?:ready|starting) +out (?P<out>\d+), fallback (?P<net>\d+), in (?P<got>\d+)")
     return {m["service"]: (int(m["out"]), int(m["net"]), int(m["got"])) for m in line.finditer(status)}
 
 
@@ -176,10 +176,128 @@ async def test_garbage_on_every_key_never_kills_a_service(system):
         # Fusion is still ticking and never commanded motion from garbage.
         got = await velocities.next(timeout=5.0)
         assert got.msg.is_zero
-    assert len(processes_with(f"--connect {endpoint(port)}")) == len(SERVICES)
+    # Every service is still there (a service's passing child, forked but not yet exec'd, may show a moment).
+    await wait_for(lambda: len(processes_with(f"--connect {endpoint(port)}")) == len(SERVICES), 5.0, "the five services")
     # ... and reflexnav status shows what each service dropped.
     status = subprocess.run(reflexnav("status", "--connect", endpoint(port), "--duration-s", "0.5"),
                             capture_output=True, text=True, timeout=30)  # fmt: skip
     fusion = next(line for line in status.stdout.splitlines() if line.strip().startswith("fusion "))
     dropped = re.search(r"(?:off|in \d+) +(\d+)", fusion)  # after the shared-memory column
     assert dropped and int(dropped[1]) > 0 and "cmd/estop" in fusion, status.stdout
+
+
+async def wait_line(out: LineReader, text: str, proc: Proc, timeout: float) -> None:
+    await wait_for(lambda: out.has(text) or not proc.alive(), timeout, f"{text!r} in the launcher's output")
+    assert out.has(text), out.text()
+
+
+async def test_up_says_when_the_system_is_ready_and_status_shows_readiness(model_args):
+    port = free_port()
+    proc = Proc(reflexnav("up", "--listen", endpoint(port), *model_args))
+    out = LineReader(proc)
+    try:
+        await wait_line(out, "system ready: camera, clip, detic, fusion, base", proc, 120.0)
+        ep = endpoint(port)
+        status = subprocess.run(reflexnav("status", "--connect", ep, "--duration-s", "0.5", "--require", "clip,detic,fusion,base,camera"),
+                                capture_output=True, text=True, timeout=30)  # fmt: skip
+        assert status.returncode == 0, status.stdout + status.stderr
+        assert status.stdout.count(" ready ") >= 6, status.stdout  # five services and the launcher
+        assert "e-stop:      released" in status.stdout and "instruction: none yet" in status.stdout, status.stdout
+        said = subprocess.run(reflexnav("say", "--connect", ep, "go"), capture_output=True, text=True, timeout=30)
+        assert said.returncode == 0, said.stderr
+        status = subprocess.run(reflexnav("status", "--connect", ep, "--duration-s", "0.5"), capture_output=True, text=True, timeout=30)
+        assert re.search(r"instruction: \d+: 'go'", status.stdout) and re.search(r"fusion: +\w+", status.stdout), status.stdout
+        assert "\x1b[" not in out.text()  # no colour codes in the prefixed output
+    finally:
+        proc.stop()
+        for pid in processes_with(endpoint(port)):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_status_require_waits_for_readiness_not_liveness():
+    """A live service that is still starting (a scorer loading its model) is not ready: --require says which."""
+    port = free_port()
+
+    async def scenario() -> tuple[int, str]:
+        from tests.helpers import router_bus
+
+        async with router_bus(port) as bus:
+            bus.declare_token(bus.keys.health("clip", "box-1"))  # live, model still loading: no ready token
+            proc = await asyncio.create_subprocess_exec(
+                *reflexnav("status", "--connect", endpoint(port), "--duration-s", "0.1", "--require", "clip"),
+                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
+            )  # fmt: skip
+            text, _ = await asyncio.wait_for(proc.communicate(), 30.0)
+            return proc.returncode, text.decode()
+
+    rc, text = asyncio.run(scenario())
+    assert rc == 1 and "not ready: clip (live, still starting)" in text, text
+
+
+def test_up_ignores_the_client_commands_connect_variable(monkeypatch):
+    """REFLEXNAV_CONNECT, exported for say/status, must not make up's own router dial (itself)."""
+    from common.cli import build_parser
+
+    monkeypatch.setenv("REFLEXNAV_CONNECT", "tcp/127.0.0.1:7447")
+    for command in (["up"], ["router"], ["up", "--listen", "tcp/127.0.0.1:7447"]):
+        args = build_parser().parse_args(command)
+        args.prepare(args)
+        assert args.router_options.connect == (), command
+    args = build_parser().parse_args(["status"])  # the client commands still take it
+    from common.zconfig import bus_options_from_args
+
+    assert bus_options_from_args(args).connect == ("tcp/127.0.0.1:7447",)
+
+
+def test_up_profile_sim_is_the_simulated_system():
+    from common.cli import build_parser
+    from services.sim.experiment import SYSTEM, system_setup
+
+    args = build_parser().parse_args(["up", "--profile", "sim", "--args", "sim=--scene advanced"])
+    args.prepare(args)
+    assert args.plan.services == SYSTEM
+    expected = system_setup("basic").args
+    for name in SYSTEM:
+        extra = ("--scene", "advanced") if name == "sim" else ()
+        assert args.plan.extra_args.get(name, ()) == expected[name] + extra, name
+    args = build_parser().parse_args(["up", "--profile", "sim", "--services", "sim,fusion,base"])
+    args.prepare(args)
+    assert args.plan.services == ("sim", "fusion", "base")
+
+
+async def test_up_profile_sim_drives_on_the_operators_instruction():
+    port = free_port()
+    proc = Proc(reflexnav("up", "--profile", "sim", "--listen", endpoint(port)))
+    out = LineReader(proc)
+    try:
+        await wait_line(out, "system ready: sim, clip, detic, fusion, base", proc, 120.0)
+        async with client_bus(port) as bus:
+            velocities = bus.subscribe_latest(bus.keys.cmd_velocity, Velocity.decode)
+            said = await asyncio.to_thread(subprocess.run, reflexnav("say", "--connect", endpoint(port), "Go to the kitchen"),
+                                           capture_output=True, text=True, timeout=30)  # fmt: skip
+            assert said.returncode == 0 and "(held by fusion " in said.stdout, said.stdout + said.stderr
+            deadline = time.monotonic() + 30.0
+            while not (got := await velocities.next(timeout=5.0)).msg.linear_x_mps > 0:
+                assert time.monotonic() < deadline, f"fusion never drove: {got.msg}"
+    finally:
+        proc.stop()
+        for pid in processes_with(endpoint(port)):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_up_prints_every_scorers_hint_before_stopping(tmp_path):
+    """Offline, both scorers' weights (named by hub name) missing from the cache: each says how to provide them
+    once it finds out, whichever finds out first, then up stops (exit 1)."""
+    port = free_port()
+    proc = Proc(reflexnav("up", "--listen", endpoint(port), "--services", "clip,detic,fusion"),
+                env={"HF_HOME": str(tmp_path / "hf"), "HF_HUB_OFFLINE": "1"})  # fmt: skip
+    try:
+        assert proc.wait(120.0) == 1
+    finally:
+        proc.stop()
+    out = proc.output()
+    assert "clip   | " in out and "detic  | " in out, out
+    clip_lines = [line for line in out.splitlines() if line.startswith("clip ") and "cannot load the CLIP model" in line]
+    detic_lines = [line for line in out.splitlines() if line.startswith("detic ") and "cannot start" in line]
+    assert clip_lines and detic_lines, out
+    assert "Traceback" not in out, out

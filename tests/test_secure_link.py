@@ -47,7 +47,7 @@ from common.bus import BusUnavailable, Traffic, ZenohBus
 from common.keys import Keys
 from common.messages import EStop, Instruction, Scan, Velocity
 from common.zconfig import BusOptions, zenoh_config
-from tests.helpers import REPO, LineReader, Proc, RosSide, free_port, wait_alive, wait_for
+from tests.helpers import REPO, LineReader, Proc, RosSide, free_port, reflexnav_cli, wait_alive, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 
@@ -157,11 +157,10 @@ class Router:
     out: LineReader
 
 
-@pytest.fixture(scope="module")
-def router(certs: Certs):
-    """``reflexnav router`` with the shipped robot-router.json5 on a free loopback port."""
+def start_router(certs: Certs, cn: str = "router") -> Router:
+    """``reflexnav router`` with the shipped robot-router.json5 on a free loopback port, presenting ``cn``'s certificate."""
     port = free_port()
-    cfg = [a for item in tls_cfg(certs.good, certs.good, "router", listen=True) for a in ("--cfg", item)]
+    cfg = [a for item in tls_cfg(certs.good, certs.good, cn, listen=True) for a in ("--cfg", item)]
     proc = Proc([sys.executable, "-m", "common.cli", "router", "--zenoh-config", str(DEPLOY / "robot-router.json5"),
                  "--listen", tls_endpoint(port), *cfg])  # fmt: skip
     out = LineReader(proc)
@@ -170,9 +169,15 @@ def router(certs: Certs):
         assert proc.alive(), f"the router exited:\n{out.text()}"
         assert time.monotonic() < deadline, f"the router never came up:\n{out.text()}"
         time.sleep(0.02)
-    yield Router(port, proc, out)
-    proc.stop()
-    assert "Traceback" not in out.text(), out.text()
+    return Router(port, proc, out)
+
+
+@pytest.fixture(scope="module")
+def router(certs: Certs):
+    router = start_router(certs)
+    yield router
+    router.proc.stop()
+    assert "Traceback" not in router.out.text(), router.out.text()
 
 
 # -- the robot side of the ROS bridge -------------------------------------------------------------
@@ -233,9 +238,14 @@ def test_gen_certs_makes_one_certificate_per_identity(certs: Certs):
         pem = certs.good / f"{cn}.pem"
         text = openssl("x509", "-in", str(pem), "-noout", "-text").stdout
         assert f"CN = {cn}" in text and "NIST CURVE: P-256" in text, text
-        assert "DNS:localhost" in text and "IP Address:127.0.0.1" in text, text
-        assert "TLS Web Server Authentication, TLS Web Client Authentication" in text, text
+        if cn == "router":  # the one server certificate, with the robot's names
+            assert "DNS:localhost" in text and "IP Address:127.0.0.1" in text, text
+            assert re.search(r"Extended Key Usage: *\n *TLS Web Server Authentication\n", text), text
+        else:  # client-only, no names: no client's key can pose as the router
+            assert "Subject Alternative Name" not in text, text
+            assert re.search(r"Extended Key Usage: *\n *TLS Web Client Authentication\n", text), text
         assert (certs.good / f"{cn}.key").stat().st_mode & 0o077 == 0  # private keys are the owner's only
+    assert certs.good.stat().st_mode & 0o077 == 0  # and so is their folder
     verify = openssl("verify", "-CAfile", str(certs.good / "ca.pem"), *(str(certs.good / f"{cn}.pem") for cn in IDENTITIES))
     assert verify.returncode == 0, verify.stdout + verify.stderr
     other = openssl("verify", "-CAfile", str(certs.good / "ca.pem"), str(certs.other / "fusion.pem"))
@@ -243,6 +253,22 @@ def test_gen_certs_makes_one_certificate_per_identity(certs: Certs):
     if (REPO / ".git").exists() and shutil.which("git"):
         ignored = subprocess.run(["git", "check-ignore", "-q", "deploy/certs/ca.key"], cwd=REPO, check=False)
         assert ignored.returncode == 0, "deploy/certs/ must be git-ignored"
+
+
+def test_gen_certs_reissues_a_key_owner_only_whatever_the_old_file_mode(tmp_path: Path):
+    out = tmp_path / "certs"
+    for _ in range(2):
+        done = subprocess.run(["bash", str(GEN_CERTS), "--out", str(out), "--identity", "clip"],
+                              capture_output=True, text=True, timeout=60, check=False)  # fmt: skip
+        assert done.returncode == 0, done.stdout + done.stderr
+        (out / "clip.key").chmod(0o644)  # as a copy between hosts may leave it
+        (out / "ca.key").chmod(0o644)
+    done = subprocess.run(["bash", str(GEN_CERTS), "--out", str(out), "--identity", "clip"],
+                          capture_output=True, text=True, timeout=60, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (out / "clip.key").stat().st_mode & 0o077 == 0
+    assert (out / "ca.key").stat().st_mode & 0o077 == 0
+    assert out.stat().st_mode & 0o077 == 0
 
 
 def test_shipped_configs_are_secured():
@@ -288,16 +314,32 @@ async def test_no_valid_certificate_no_session(certs: Certs, router: Router):
             async with ZenohBus(zenoh_config(client_options(port, cfg, "robot-fusion.json5")), keys=Keys()):
                 pass
         timings[what] = time.monotonic() - t0
-    # Plain TCP to the TLS listener, with a valid certificate at hand.
-    with pytest.raises(BusUnavailable):
+    # Plain TCP to the TLS listener, with a valid certificate at hand: refused, and the message says why.
+    with pytest.raises(BusUnavailable, match="is not a plain tcp zenoh router: a secured router takes only tls/"):
         opts = client_options(port, tls_cfg(certs.good, certs.good, "fusion"), "robot-fusion.json5", f"tcp/127.0.0.1:{port}")
         async with ZenohBus(zenoh_config(opts), keys=Keys()):
             pass
+    rc, out, err = await reflexnav_cli("status", "--connect", f"tcp/127.0.0.1:{port}", "--duration-s", "0.1")
+    assert rc == 2 and "secured router takes only tls/" in err and "is `reflexnav up`" not in err, err
     # The same config with the right certificate connects (the refusals above were about the certificate).
     async with bus_as(certs, port, "fusion") as bus:
         assert list(bus.session.info.routers_zid())
     print("\nrefused in (s):", {k: round(v, 3) for k, v in timings.items()})
     assert max(timings.values()) < 5.0
+
+
+async def test_a_client_certificate_cannot_pose_as_the_router(certs: Certs):
+    """A router presenting a scorer's key (say behind a redirected name): no client of the robot connects to it."""
+    rogue = start_router(certs, "clip")
+    try:
+        for cn in ("operator", "fusion", "base", "camera"):
+            with pytest.raises(BusUnavailable):
+                async with bus_as(certs, rogue.port, cn):
+                    pass
+        rc, out = await reflexnav_as(certs, rogue.port, "operator", "estop", "--timeout-s", "1")
+        assert rc == 2 and "held by" not in out, out  # nothing there confirms an e-stop it never delivers
+    finally:
+        rogue.proc.stop()
 
 
 async def test_two_sessions_exchange_over_mtls_and_the_router_caps_size(certs: Certs, router: Router):
@@ -353,9 +395,15 @@ async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs:
     robot = RosSide(strict=False)  # a hostile peer's Twists may set every field
     figures: dict[str, float] = {}
     counts: dict[str, int] = {"rogue cmd/velocity sent": 0, "rogue raw Twist sent": 0, "rogue releases sent": 0}
-    async with bus_as(certs, port, "ros-bridge") as bridge, bus_as(certs, port, "operator") as operator, \
-            bus_as(certs, port, "fusion") as fusion, bus_as(certs, port, "camera") as camera, \
-            bus_as(certs, port, "rogue") as rogue:  # fmt: skip
+    async with contextlib.AsyncExitStack() as stack:
+        bridge, operator, fusion, camera, rogue, clip, detic, base_id, health, bridge2 = [
+            await stack.enter_async_context(bus_as(certs, port, cn))
+            for cn in ("ros-bridge", "operator", "fusion", "camera", "rogue", "clip", "detic", "base", "health", "ros-bridge")
+        ]
+        #: Every identity but fusion, on cmd/velocity; every one but the base, on the robot's cmd_vel key
+        #: (a second ros-bridge session: the bridge's own puts would loop back to its tap).
+        not_fusion = (camera, rogue, operator, clip, detic, base_id, health, bridge2)
+        not_base = (camera, rogue, fusion, operator, clip, detic, health, bridge2)
         for key in CMD_VEL_KEYS_AS_THE_BRIDGE_SUBSCRIBES:
             bridge.tap(key, robot.on_payload)
         scans = fusion.subscribe_latest(fusion.keys.sensors_scan, Scan.decode)
@@ -394,12 +442,12 @@ async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs:
             # Only rogues command: camera and a valid-CA rogue on cmd/velocity, everyone but the base
             # with a raw Twist on the robot's cmd_vel key (both forms). The robot side sees no motion.
             def rogue_velocity():
-                for bus in (camera, rogue, operator):
+                for bus in not_fusion:
                     bus.put(bus.keys.cmd_velocity, Velocity(time.time_ns(), 0.31, 0.0, 0.0, reason="track"), Traffic.CONTROL)
                     counts["rogue cmd/velocity sent"] += 1
 
             def rogue_twist():
-                for bus in (camera, rogue, fusion, operator):  # (the bridge's own puts would loop back to its tap)
+                for bus in not_base:
                     for key in CMD_VEL_KEYS:
                         bus.put(key, raw_twist(2.0), Traffic.CONTROL)
                         counts["rogue raw Twist sent"] += 1
@@ -428,13 +476,13 @@ async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs:
                 # The operator's e-stop (the real `reflexnav estop`): zero at once, held whatever fusion says.
                 t_stop = time.monotonic()
                 rc, out = await reflexnav_as(certs, port, "operator", "estop", "--reason", "secure-link test")
-                assert rc == 0 and re.search(r"e-stop engaged \(held by [12] process", out), out  # base, router: the first to answer
+                assert rc == 0 and re.search(r"e-stop engaged \(held by base \S+\)\n", out), out  # the base alone confirms
                 zero = await robot.first(t_stop, lambda s: s.zero, "zero after the operator's e-stop")
                 figures["operator estop (CLI) to zero (s)"] = zero.t - t_stop
 
                 # Releases from anyone but the operator: ignored, the base stays engaged.
                 def rogue_release():
-                    for bus in (camera, rogue, fusion, bridge):
+                    for bus in (camera, rogue, fusion, bridge, clip, detic, base_id, health):
                         bus.put(bus.keys.cmd_estop, EStop(time.time_ns(), False, "rogue"), Traffic.CONTROL)
                         counts["rogue releases sent"] += 1
 
@@ -445,15 +493,21 @@ async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs:
                 counts["robot samples while engaged (all zero)"] = len(held)
                 # Nor can a stranger answer the late joiners' query with a "released" of its own.
                 fake = EStop(time.time_ns(), False, "rogue holder").encode()
-                for bus in (camera, rogue):
+                for bus in (camera, rogue, clip, detic):
                     bus.serve(bus.keys.cmd_estop, lambda key=bus.keys.cmd_estop: [(key, fake)])
                 answers = await operator.query(operator.keys.cmd_estop, EStop.decode, timeout_s=1.0)
                 assert len(answers) == 2 and all(a.msg.engaged for a in answers), answers  # the base and the router
+                # Nor confirm on the base's behalf: only the base may answer held/base/*/estop.
+                for bus in (camera, rogue, clip, fusion):  # (not the operator: its own query would reach it in-session)
+                    forged = bus.keys.held("base", "forged-1", "estop")
+                    bus.serve(forged, lambda key=forged: [(key, fake)])
+                confirmations = await operator.query(operator.keys.held_by("base", "estop"), EStop.decode, timeout_s=1.0)
+                assert [c.msg.engaged for c in confirmations] == [True], confirmations
 
                 # The operator's release frees it: fusion's command gets through again.
                 t_release = time.monotonic()
                 rc, out = await reflexnav_as(certs, port, "operator", "estop", "--release")
-                assert rc == 0 and re.search(r"e-stop released \(held by [12] process", out), out
+                assert rc == 0 and re.search(r"e-stop released \(held by base \S+\)\n", out), out
                 again = await robot.first(t_release, lambda s: not s.zero, "moving after the operator's release")
                 figures["operator release (CLI) to moving (s)"] = again.t - t_release
                 assert (again.vx, again.wz) == (0.2, 0.1)
@@ -465,30 +519,41 @@ async def test_only_fusion_moves_the_robot_and_only_the_operator_releases(certs:
 
 
 async def test_operator_commands_and_status_through_the_acl(certs: Certs, router: Router):
-    """`reflexnav say` and `status` as the operator; an instruction from anyone else is not taken."""
+    """`reflexnav say` and `status` as the operator; an instruction from anyone else is not taken, and no scorer
+    (nor anyone but fusion) can answer for it."""
+    from common.instruction import CurrentInstruction
+
     port = router.port
-    rc, out = await reflexnav_as(certs, port, "operator", "say", "go to the kitchen")
-    assert rc == 0 and "held by 1 process" in out, out  # the router's holder
-    said = int(out.split()[1].rstrip(":"))
     async with bus_as(certs, port, "operator") as operator, bus_as(certs, port, "rogue") as rogue, \
             bus_as(certs, port, "fusion") as fusion, bus_as(certs, port, "camera") as camera, \
-            bus_as(certs, port, "detic") as detic, bus_as(certs, port, "health") as health:  # fmt: skip
+            bus_as(certs, port, "detic") as detic, bus_as(certs, port, "clip") as clip, \
+            bus_as(certs, port, "health") as health:  # fmt: skip
+        driven = CurrentInstruction(fusion)  # as fusion holds and confirms it
+        fusion.serve_held(fusion.keys.held("fusion", "test-1", "instruction"), driven.sub)
+        rc, out = await reflexnav_as(certs, port, "operator", "say", "--timeout-s", "3", "go to the kitchen")
+        assert rc == 0 and "(held by fusion test-1)" in out, out
+        said = int(out.split()[1].rstrip(":"))
         heard: list[Instruction] = []
         fusion.tap(fusion.keys.cmd_instruction, lambda k, p: heard.append(Instruction.decode(p)))
         marker = Instruction(id=said + 1, text="go to the kitchen", stamp_ns=time.time_ns())
         t0 = time.monotonic()
         while not any(i.id == marker.id for i in heard):  # every round: the rogues first, then the operator
-            for bus in (rogue, camera, detic, health):  # (not fusion: its own puts would loop back to its tap)
-                bus.put(bus.keys.cmd_instruction, Instruction(id=2**62, text="go outside", stamp_ns=time.time_ns()))
+            for bus in (rogue, camera, detic, clip, health):  # (not fusion: its own puts would loop back to its tap)
+                bus.put(bus.keys.cmd_instruction, Instruction(id=said + 2, text="go outside", stamp_ns=time.time_ns()))
             operator.put(operator.keys.cmd_instruction, marker)
             await asyncio.sleep(0.05)
             assert time.monotonic() - t0 < 10.0, "the operator's instruction never reached fusion"
         assert {i.id for i in heard} == {marker.id}, heard
-        fake = Instruction(id=2**63 - 1, text="go outside", stamp_ns=time.time_ns()).encode()
-        for bus in (rogue, camera):  # a stranger answering the late joiners' query
+        fake = Instruction(id=said + 3, text="go outside", stamp_ns=time.time_ns()).encode()
+        for bus in (rogue, camera, clip, detic):  # a stranger, or a scorer box, answering the late joiners' query
             bus.serve(bus.keys.cmd_instruction, lambda key=bus.keys.cmd_instruction: [(key, fake)])
         held = await operator.query(operator.keys.cmd_instruction, Instruction.decode, timeout_s=1.0)
-        assert [r.msg.id for r in held] == [marker.id], held
+        assert sorted(r.msg.id for r in held) == [marker.id, marker.id], held  # the router's holder and fusion's
+        for bus in (rogue, camera, clip, detic):  # nor confirm on fusion's behalf
+            forged = bus.keys.held("fusion", "forged-1", "instruction")
+            bus.serve(forged, lambda key=forged: [(key, fake)])
+        confirmations = await operator.query(operator.keys.held_by("fusion", "instruction"), Instruction.decode, timeout_s=1.0)
+        assert [(c.key, c.msg.id) for c in confirmations] == [(fusion.keys.held("fusion", "test-1", "instruction"), marker.id)]
 
         # A healthcheck probe (CN health) reads the health tokens, and only them.
         assert await health.alive(health.keys.health_all) == await operator.alive(operator.keys.health_all) != []

@@ -110,14 +110,17 @@ class RosLink:
         self._cmd = bus.publisher(cmd_key, Traffic.CONTROL)
         scan_out = bus.publisher(bus.keys.sensors_scan, Traffic.DATA)
         odom_out = bus.publisher(bus.keys.state_odom, Traffic.DATA)
-        # The decoders run on zenoh's threads; a failure is counted, logged and dropped by the bus.
+        # The decoders run on zenoh's threads; a failure is counted, logged and dropped by the bus. The bridge's
+        # own keys may carry a literal `*` chunk (zenoh-bridge-ros1 on its default namespace): taken as they are.
         self._feeds = [
-            (bus.subscribe_latest(k, lambda p: codec.decode_scan(p, now_ns=clock.time_ns(), pose=pose, stamp_from=stamp_from)), scan_out)
+            (bus.subscribe_latest(k, lambda p: codec.decode_scan(p, now_ns=clock.time_ns(), pose=pose, stamp_from=stamp_from),
+                                  concrete_only=False), scan_out)
             for k in scan_keys
         ] + [
-            (bus.subscribe_latest(k, lambda p: codec.decode_odom(p, now_ns=clock.time_ns(), stamp_from=stamp_from)), odom_out)
+            (bus.subscribe_latest(k, lambda p: codec.decode_odom(p, now_ns=clock.time_ns(), stamp_from=stamp_from),
+                                  concrete_only=False), odom_out)
             for k in odom_keys
-        ]
+        ]  # fmt: skip
 
     def send(self, twist: Twist) -> None:
         self._cmd.put(self.codec.encode_twist(twist))

@@ -19,8 +19,15 @@ Settings:  ``cmd_timeout_ms`` (500), ``publish_hz`` (20), ``max_linear_mps``
            (0.75, Fetch), ``max_angular_accel_radps2`` (3.0), the laser pose
            in the base frame (Fetch ``laser_link``: x 0.235 m), ``stamp_from``;
            per backend the topic names (``/cmd_vel``, ``/base_scan``,
-           ``/odom``) and the bridge namespace; ``python -m services.base
+           ``/odom``) and the bridge namespace; ``estop_state`` (where the
+           latch is kept across restarts); ``python -m services.base
            --help`` lists them all.
+Answers:   ``held/base/<id>/estop``: the e-stop it obeys (what
+           ``reflexnav estop`` confirms from); ``cmd/estop`` for late joiners.
+
+The e-stop survives a restart of the whole robot: the latch is written to
+``--estop-state`` on every change, and the bridge starts engaged when that
+file says engaged or cannot be read (common.estop.EStopFile).
 
 The safety rules live in :mod:`services.base.safety` (pure, tested on a fake
 clock); this module only wires them to the bus: commands and e-stop changes
@@ -40,9 +47,11 @@ from typing import Any
 
 from common.bus import Bus, QueuedSubscription
 from common.clock import Clock, ticks
-from common.estop import LatchedEStop
+from common.cliparse import EXIT_USAGE
+from common.estop import EStopFile, EStopStateError, LatchedEStop, default_state_path
 from common.log import RateLimitedLog
-from common.messages import Velocity
+from common.messages import EStop, Velocity
+from common.service import instance_id
 from common.settings import Settings as _Base
 from common.settings import SettingsError, backend, backend_config, setting
 from services.base.links import LINKS, Link, SensorOptions
@@ -71,6 +80,11 @@ class Settings(_Base):
         "header", "stamp_ns of scan/odom: the ROS header stamp (receive time when unset), or the receive time",
         choices=("header", "receive"),
     )
+    estop_state: str = setting(
+        "", "file the e-stop latch is kept in across restarts; it starts engaged when the file says so or cannot be "
+        "read (default: $XDG_STATE_HOME/reflexnav/estop.json, ~/.local/state when unset; estop-<namespace>.json "
+        "under a namespace)",
+    )  # fmt: skip
 
     def check(self) -> None:
         period_ms = 1000.0 / self.publish_hz
@@ -78,6 +92,15 @@ class Settings(_Base):
             raise SettingsError(
                 f"cmd_timeout_ms: {self.cmd_timeout_ms} is shorter than one publish period ({period_ms:.1f} ms)"
             )
+
+    def estop_file(self, namespace: str) -> EStopFile:
+        return EStopFile(self.estop_state or default_state_path(namespace))
+
+    def check_places(self, namespace: str) -> None:
+        try:
+            self.estop_file(namespace).check_writable()
+        except EStopStateError as exc:  # a base that could not keep its latch must not drive
+            raise SettingsError(f"estop_state: {exc}") from None
 
     def sensors(self) -> SensorOptions:
         return SensorOptions(self.laser_x_m, self.laser_y_m, self.laser_yaw_rad, self.stamp_from)
@@ -101,11 +124,12 @@ def open_link(settings: Settings, bus: Bus) -> Link:
 class Bridge:
     """The thin handler: bus events into the gate, the gate's output to the link."""
 
-    def __init__(self, settings: Settings, link: Link, clock: Clock) -> None:
+    def __init__(self, settings: Settings, link: Link, clock: Clock, state_file: EStopFile | None = None) -> None:
         self.settings = settings
         self.gate = CommandGate(settings.limits())
         self.link = link
         self.clock = clock
+        self.state_file = state_file
         self.sent = 0
         self._state = self.gate.state
         self._warn = RateLimitedLog(log)
@@ -150,6 +174,11 @@ class Bridge:
         if self.gate.on_estop(estop.engaged, self.clock.monotonic_ns()):
             state = estop.state
             reason = state.reason if state is not None else ""
+            if self.state_file is not None and state is not None:
+                try:
+                    self.state_file.save(state)
+                except OSError as exc:  # the latch in memory holds; only a restart would forget it
+                    log.error("cannot keep the e-stop state", extra={"fields": {"file": self.state_file.path, "reason": str(exc)}})
             if self.gate.estop:
                 log.warning("e-stop engaged: holding zero", extra={"fields": {"reason": repr(reason)}})
                 self.send(ZERO)
@@ -171,10 +200,36 @@ class Bridge:
             self._note_state("stale: no fresh command" if self.gate.state is State.IDLE else "")
 
 
+def restore_estop(settings: Settings, bus: Bus, estop: LatchedEStop) -> EStopFile:
+    """The latch kept across restarts: engaged again when the file says so or cannot be read; exit 2 when its
+    place cannot be written (a base that could not keep its latch must not drive)."""
+    state_file = settings.estop_file(bus.keys.namespace)
+    try:
+        state_file.check_writable()
+    except EStopStateError as exc:  # checked while parsing too; the folder may have gone since
+        log.error(str(exc))
+        raise SystemExit(EXIT_USAGE) from None
+    restored, why = state_file.restore(bus.clock.time_ns())
+    if restored is not None:
+        estop.sub.offer(bus.keys.cmd_estop, restored.encode())  # before any holder's answer: theirs never release it
+        log.warning(f"{why}: `reflexnav estop --release` to drive", extra={"fields": {"file": state_file.path}})
+    else:
+        # Held as released from the start, so that `reflexnav status` can say so; an engage a live holder
+        # answers with still wins (LatchedEStop's start-up rule), an answered release changes nothing.
+        released = EStop(bus.clock.time_ns(), False, "released at start")
+        estop.sub.offer(bus.keys.cmd_estop, released.encode())
+        log.info(why, extra={"fields": {"file": state_file.path}})
+        if not state_file.path.exists():
+            state_file.save(released)
+    return state_file
+
+
 async def main(settings: Settings, bus: Bus) -> None:
     link = open_link(settings, bus)
-    bridge = Bridge(settings, link, bus.clock)
     estop = LatchedEStop(bus)
+    bridge = Bridge(settings, link, bus.clock, restore_estop(settings, bus, estop))
+    # The e-stop the base obeys, confirmed under its own identity (`reflexnav estop` counts only this answer).
+    bus.serve_held(bus.keys.held("base", instance_id(), "estop"), estop.sub)
     commands = bus.subscribe_queued(bus.keys.cmd_velocity, Velocity.decode, depth=4)
     log.info(
         "bridging",

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from common.bus import Bus
+from common.hub import offline_unless_reachable
 from common.keys import SCORES_CLIP
 from common.messages import MAX_SECTORS
 from common.runtime import RuntimeSettings, apply_threads
@@ -154,6 +155,7 @@ async def load_model(settings: Settings, bus: Any = None) -> Any:
 
 async def main(settings: Settings, bus: Bus, *, timing: Callable[[Any, int], float] = score_time_s) -> None:
     """Load the model, choose N if ``--n-split auto`` (``timing``: see :func:`choose_n_split`), and score."""
+    offline_unless_reachable(log)  # a hub that cannot be reached: the local cache only, never minutes of retries
     try:
         model = await load_model(settings, bus)
     except ModelUnavailable as exc:

@@ -38,6 +38,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from common.bus import Bus
+from common.hub import offline_unless_reachable
 from common.keys import DETECTIONS_DETIC, SCORES_DETIC
 from common.messages import MAX_SECTORS
 from common.runtime import RuntimeSettings, apply_threads, resolve_device
@@ -180,6 +181,7 @@ async def main(settings: Settings, bus: Bus) -> None:
         "sbert": settings.sbert_model,
         "device": settings.device,
     }
+    offline_unless_reachable(log)  # a hub that cannot be reached: the local cache only, never minutes of retries
     log.info("loading models", extra={"fields": fields})
     t0 = time.perf_counter()
     try:

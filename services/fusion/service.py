@@ -5,6 +5,9 @@ Reads:     ``scores/clip``, ``scores/detic``, ``sensors/scan`` (latest-only),
            ``cmd/estop`` (latched).
 Publishes: ``cmd/velocity`` (Velocity) every period, with ``reason`` one of
            track, blocked, stale, idle, estop and ``mode`` the modalities used.
+Answers:   ``held/fusion/<id>/instruction``: the instruction it drives by
+           (what ``reflexnav say`` confirms from); ``cmd/instruction`` and
+           ``cmd/estop`` for late joiners.
 Settings:  ``python -m services.fusion --help``; ``--preset paper`` gives the
            paper's numbers (n_extract 2, turn threshold 0.6 rad, k 0.5,
            10 Hz, 1.0 m/s).
@@ -26,9 +29,10 @@ from common.estop import LatchedEStop
 from common.instruction import CurrentInstruction
 from common.log import RateLimitedLog
 from common.messages import Scan, Scores, Velocity
+from common.service import instance_id
 from common.settings import Settings as _Base
 from common.settings import SettingsError, setting
-from services.fusion.controller import ControlParams, ReflexController
+from services.fusion.controller import ControlParams, Decision, ReflexController
 from services.fusion.logic import DRIVES, FUSION_MODES
 
 log = logging.getLogger("fusion")
@@ -77,9 +81,35 @@ class Settings(_Base):
         return ControlParams(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
 
 
+class DecisionLog:
+    """Logs each change of decision. The obstacle gate's flapping (blocked and back to track at an obstacle's
+    edge, up to the control rate: 234 warnings in a 70 s demo) at most once per ``interval_s`` per kind, with
+    the count of those left out; every other change (a fallback, staleness, the e-stop) at once."""
+
+    def __init__(self, interval_s: float = 5.0) -> None:
+        self._limited = RateLimitedLog(log, interval_s)
+        self._last: tuple[str, str] | None = None
+
+    def note(self, decision: Decision) -> None:
+        v = decision.velocity
+        if (decision.note, v.reason) == self._last:
+            return
+        was = self._last[1] if self._last is not None else ""
+        self._last = (decision.note, v.reason)
+        level = logging.INFO if v.reason in ("track", "idle") and not decision.note else logging.WARNING
+        message = decision.note or v.reason
+        fields = {"reason": v.reason, "mode": v.mode or "-"}
+        if v.reason == "blocked" or (v.reason == "track" and not decision.note and was == "blocked"):
+            self._limited.log(level, v.reason, message, **fields)
+        else:
+            log.log(level, message, extra={"fields": fields})
+
+
 async def main(settings: Settings, bus: Bus) -> None:
     keys = bus.keys
     instruction = CurrentInstruction(bus)
+    # What fusion drives by, confirmed under its own identity (`reflexnav say` counts only this answer).
+    bus.serve_held(keys.held("fusion", instance_id(), "instruction"), instruction.sub)
     estop = LatchedEStop(bus)
     clip = bus.subscribe_latest(keys.scores_clip, Scores.decode)
     detic = bus.subscribe_latest(keys.scores_detic, Scores.decode)
@@ -91,8 +121,8 @@ async def main(settings: Settings, bus: Bus) -> None:
         extra={"fields": {"linear_speed_mps": settings.linear_speed_mps, "drive": settings.drive,
                           "rate_hz": settings.rate_hz, "preset": settings.preset or "-"}},
     )
-    last_note = last_reason = None
     skew_log = RateLimitedLog(log)
+    changes = DecisionLog()
     try:
         async for _ in ticks(settings.rate_hz, bus.clock):
             decision = controller.step(
@@ -103,11 +133,7 @@ async def main(settings: Settings, bus: Bus) -> None:
                 key, skew = controller.skew_ns.popitem()
                 skew_log.warning(key, "clock skew: a message stamped far from its arrival is not used as fresh",
                                  key=key, skew_s=round(skew / 1e9, 2))  # fmt: skip
-            v = decision.velocity
-            if decision.note != last_note or v.reason != last_reason:
-                level = logging.INFO if v.reason in ("track", "idle") and not decision.note else logging.WARNING
-                log.log(level, decision.note or v.reason, extra={"fields": {"reason": v.reason, "mode": v.mode or "-"}})
-                last_note, last_reason = decision.note, v.reason
+            changes.note(decision)
     finally:
         # Leaving the loop (shutdown, crash): tell the base to stop now rather than at its timeout.
         pub.put(Velocity(bus.clock.time_ns(), 0.0, 0.0, 0.0, reason="idle"))

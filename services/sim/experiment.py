@@ -252,3 +252,19 @@ def not_run(step: Step, mode: str, trial: int, index: int, pose: tuple[float, fl
         step.instruction, mode, trial, index, error, error, False, True, 0.0, 0.0, "not-run", step.task, step.target,
         step.success_radius, [(0.0, *pose)],
     )  # fmt: skip
+
+
+def _sim_profile() -> Any:
+    from common.launcher import LaunchProfile
+
+    return LaunchProfile(
+        "sim",
+        "the simulator (basic scene; --args sim='--scene advanced') in the camera's and the robot's place, "
+        "with the stand-in perception",
+        SYSTEM,
+        dict(system_setup("basic").args),
+    )
+
+
+#: ``reflexnav up --profile sim``: the simulated system of ``reflexnav demo``, left running for the operator's commands.
+SIM_PROFILE = _sim_profile()

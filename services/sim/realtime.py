@@ -183,10 +183,16 @@ class RealtimeSystem:
                 await self.bus.close()
 
     async def start_services(self) -> None:
-        """Start clip, detic, fusion and base (the simulator starts with each run)."""
+        """Start clip, detic, fusion and base (the simulator starts with each run).
+
+        The simulated robot's e-stop latch is kept beside the logs, never in the place a real robot's base
+        keeps its own (``--estop-state``'s default): a simulation never starts a real robot engaged, nor
+        the other way round; a later flag in the setup wins.
+        """
         for name in SYSTEM:
             if name != "sim":
-                await self.procs.start(name, self.setup.of(name))
+                extra = ("--estop-state", str(self.procs.log_dir / "estop.json")) if name == "base" else ()
+                await self.procs.start(name, extra + self.setup.of(name))
 
     async def start_sim(self, seed: int) -> SimTruth:
         """(Re)start the simulator with ``seed``; returns its first truth."""
