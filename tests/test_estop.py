@@ -79,8 +79,8 @@ async def test_a_late_joiner_takes_an_engaged_answer_over_a_released_one():
         engaged_holder = LatchedEStop(b)  # ... and one that holds an engage (it missed the release)
         engaged_holder.sub.offer(b.keys.cmd_estop, EStop(stamp(), True, "engaged").encode())
         late = LatchedEStop(c)  # asks both
+        # Both answers are offered in one pass once the query returns: the first one held means all were.
         await wait_for(lambda: late.state is not None, 5.0, "late joiner fetched")
-        await asyncio.sleep(0.05)
         assert late.engaged  # the safe side wins
 
 

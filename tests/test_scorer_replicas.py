@@ -90,7 +90,7 @@ async def test_two_replicas_split_three_robots_without_double_work_and_hand_over
                 await wait_for(lambda out=out: out.has("replicas=2"), 90.0, "a replica seeing both")
             t_settled = time.monotonic() + 0.5
             await wait_for(lambda: tally.robots_since(t_settled) == set(ROBOTS), 30.0, "scores for every robot")
-            await asyncio.sleep(2.0)  # two more seconds of frames, all replicas up
+            await asyncio.sleep(2.0)  # an observed window: two more seconds of frames with both replicas
             with tally.lock:
                 settled = [(ns, seq, n) for (ns, seq), n in tally.count.items()
                            if any(w > t_settled and r == ns and s == seq for w, r, s in tally.arrivals)]  # fmt: skip
