@@ -295,7 +295,7 @@ async def scorer_loop(
             run_scorer(service_bus, model, scores_key=scores_key, n_split=n_split, max_rate_hz=max_rate_hz,
                        log=logging.getLogger("test.scorer"), stats=stats)
         )  # fmt: skip
-        await asyncio.sleep(0)  # one yield: the task runs its first step (the memory bus declares synchronously)
+        await asyncio.sleep(0)  # one yield, so that the task runs its first step
         try:
             yield bus, scores, stats
         finally:
