@@ -393,7 +393,7 @@ class Analysis:
 
 def analyse(run: BusRun) -> Analysis:
     """The chains of the window (module docstring): one per scores message, through its scorer."""
-    from common.messages import Scores, Velocity
+    from common.messages import ANSWER_REASONS, Scores, Velocity
 
     probe_hop: dict[tuple[str, int], float] = {}
     hops_by_key: dict[str, list[float]] = {}
@@ -437,7 +437,7 @@ def analyse(run: BusRun) -> Analysis:
 
     ages, commands = [], 0
     for stamp, _t_rv, _vkey, v in velocities:
-        if v.reason in ("track", "blocked") and run.t_start <= stamp <= run.t_end:
+        if v.reason in ANSWER_REASONS and run.t_start <= stamp <= run.t_end:
             commands += 1
             if v.frame_seq in frames:
                 ages.append((stamp - frames[v.frame_seq][0]) / 1e6)
@@ -465,7 +465,7 @@ def analyse(run: BusRun) -> Analysis:
             if j + 1 < len(got) and at_fusion_all[j + 1] <= stamp:
                 chain.skipped["superseded"] += 1  # newer scores of this scorer came before that tick
                 continue
-            if v.reason not in ("track", "blocked") or v.mode not in ("all", scorer, f"all:{scorer}"):
+            if v.reason not in ANSWER_REASONS or v.mode not in ("all", scorer, f"all:{scorer}"):
                 chain.skipped["unused"] += 1
                 continue
             capture, t_rf, fkey = frame

@@ -49,7 +49,9 @@ MAX_LABEL_CHARS = 256
 MAX_SENTENCE_CHARS = 8192
 
 ENCODINGS = ("jpeg", "rgb8", "bgr8")
-REASONS = ("track", "blocked", "stale", "idle", "estop")
+REASONS = ("track", "blocked", "arrived", "stale", "idle", "estop")
+#: The reasons of a command that answers an instruction (the robot drives, is blocked, or has arrived).
+ANSWER_REASONS = ("track", "blocked", "arrived")
 #: Fusion modes (paper: ALL, CLIP, Detic); "" in an Instruction means "the fusion default".
 MODES = ("all", "clip", "detic")
 

@@ -48,8 +48,12 @@ def step(ctl, clock, ins=GO, clip=None, detic=None, scan="clear", estop=False):
     return ctl.step(clock.time_ns(), ins, clip, detic, scan, estop)
 
 
+#: The paper's heading, frame by frame (the project's smoothing off): for tests of the method's own rules.
+PAPER_HEADING = ControlParams(heading_smoothing=0.0)
+
+
 def test_all_mode_multiplies_and_tracks(clock):
-    ctl = ReflexController(ControlParams())
+    ctl = ReflexController(PAPER_HEADING)
     d = step(ctl, clock, clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
     v = d.velocity
     assert (v.reason, v.mode) == ("track", "all")
@@ -142,7 +146,7 @@ def test_estop_wins_over_everything(clock):
 
 def test_single_modality_modes_and_instruction_override(clock):
     clip, detic = scores(clock, LEFT), scores(clock, RIGHT, "detic")
-    only_clip = ReflexController(ControlParams(fusion_mode="clip"))
+    only_clip = ReflexController(dataclasses.replace(PAPER_HEADING, fusion_mode="clip"))
     assert step(only_clip, clock, clip=clip, detic=detic).velocity.heading_rad > 0
     assert step(only_clip, clock, clip=None, detic=detic).velocity.reason == "stale"
     ins = Instruction(id=1, text="go", stamp_ns=0, mode="detic")
@@ -151,7 +155,8 @@ def test_single_modality_modes_and_instruction_override(clock):
 
 
 def test_obstacle_blocks_linear_but_not_rotation(clock):
-    ctl = ReflexController(ControlParams())
+    """The paper's gate (no rest rule): linear zeroed, rotation kept."""
+    ctl = ReflexController(ControlParams(arrive=False))
     wall = fresh_scan(clock, walls=[wall_ahead(0.6)])
     near_ahead = [0.1, 0.1, 0.1, 1.0, 0.6, 0.1, 0.1, 0.1]  # slightly left of forward
     d = step(ctl, clock, clip=scores(clock, near_ahead), detic=scores(clock, near_ahead, "detic"), scan=wall)
@@ -249,11 +254,11 @@ def test_the_corridor_is_the_half_width_plus_the_margin(clock):
     """A post 0.33 m to the side of the path: clear of the 0.3 m half-width, inside the 0.05 m margin."""
     post = [(0.5, 0.33)]
     ahead = dict(clip=scores(clock, AHEAD), detic=scores(clock, AHEAD, "detic"))
-    d = step(ReflexController(ControlParams()), clock, scan=fresh_scan(clock, points=post), **ahead)
+    d = step(ReflexController(ControlParams(arrive=False)), clock, scan=fresh_scan(clock, points=post), **ahead)
     assert d.velocity.reason == "blocked" and d.velocity.linear_x_mps == 0.0 and "obstacle" in d.note
-    no_margin = ReflexController(ControlParams(margin_m=0.0))
+    no_margin = ReflexController(ControlParams(margin_m=0.0, arrive=False))
     assert step(no_margin, clock, scan=fresh_scan(clock, points=post), **ahead).velocity.reason == "track"
-    wider = ReflexController(ControlParams(robot_half_width_m=0.25, margin_m=0.1))  # the sum is what counts
+    wider = ReflexController(ControlParams(robot_half_width_m=0.25, margin_m=0.1, arrive=False))  # the sum is what counts
     assert step(wider, clock, scan=fresh_scan(clock, points=post), **ahead).velocity.reason == "blocked"
 
 
@@ -290,3 +295,141 @@ def test_scores_over_different_sector_counts_are_not_fused(clock):
                  (0.5,) * 6, (0.1, 0.1, 1.0, 1.0, 0.1, 0.1), compute_ms=1.0)  # fmt: skip
     d = step(ctl, clock, clip=scores(clock, AHEAD), detic=Received("scores/detic", six, clock.time_ns()))
     assert d.velocity.reason == "stale" and d.velocity.is_zero and "n_split" in d.note
+
+
+# -- the project's rules beside the paper's law (docs/design.md, "Where the method differs") ----------------
+
+
+def heading_scores(clock: FakeClock, theta: float, model="clip", ins=GO) -> Received[Scores]:
+    """Scores whose one best sector (n_extract 1) lies at ``theta``: the heading is exactly ``theta``."""
+    yaws = (theta,) + tuple(theta + (k + 1) * 2 * math.pi / 8 for k in range(7))
+    yaws = tuple(math.remainder(y, math.tau) for y in yaws)
+    a = (1.0,) + (0.1,) * 7
+    stamp = clock.time_ns()
+    msg = Scores(model, 1, stamp, stamp, ins.id, yaws, (0.5,) * 8, a, compute_ms=1.0)
+    return Received(f"scores/{model}", msg, stamp)
+
+
+REST = ControlParams(fusion_mode="clip", n_extract=1, heading_smoothing=0.0)
+
+
+def test_blocked_with_the_goal_ahead_rests_and_turning_resumes_at_the_threshold(clock):
+    ctl = ReflexController(REST)
+    wall = fresh_scan(clock, walls=[wall_ahead(0.4)])
+    below = REST.turn_threshold_rad - 1e-3
+    d = step(ctl, clock, clip=heading_scores(clock, below), scan=wall)
+    assert d.velocity.reason == "arrived" and d.velocity.is_zero and d.velocity.heading_rad == pytest.approx(below)
+    clock.advance(0.1)
+    d = step(ctl, clock, clip=heading_scores(clock, -below), scan=wall)  # still ahead, on the other side: at rest
+    assert d.velocity.reason == "arrived" and d.velocity.is_zero
+    clock.advance(0.1)
+    above = REST.turn_threshold_rad + 1e-3
+    d = step(ctl, clock, clip=heading_scores(clock, above), scan=wall)  # no longer ahead: turning resumes
+    assert d.velocity.reason == "track" and d.velocity.linear_x_mps == 0.0
+    assert d.velocity.angular_z_radps == pytest.approx(REST.k_turn * above)
+    paper = ReflexController(dataclasses.replace(REST, arrive=False))  # the paper's law turns for good
+    d = step(paper, clock, clip=heading_scores(clock, below), scan=wall)
+    assert d.velocity.reason == "blocked" and d.velocity.angular_z_radps == pytest.approx(REST.k_turn * below)
+
+
+def test_a_new_instruction_releases_the_rest(clock):
+    ctl = ReflexController(REST)
+    wall = fresh_scan(clock, walls=[wall_ahead(0.4)])
+    assert step(ctl, clock, clip=heading_scores(clock, 0.2), scan=wall).velocity.reason == "arrived"
+    clock.advance(0.1)
+    # The wall is gone, but not for arrive_release_s yet: the robot stays at its goal ...
+    assert step(ctl, clock, clip=heading_scores(clock, 0.2)).velocity.reason == "arrived"
+    clock.advance(0.1)
+    nxt = Instruction(id=2, text="go to the desk", stamp_ns=0)
+    d = step(ctl, clock, ins=nxt, clip=heading_scores(clock, 0.2, ins=nxt))  # ... until the next instruction
+    assert d.velocity.reason == "track" and d.velocity.linear_x_mps == pytest.approx(REST.linear_speed_mps)
+
+
+def test_a_rest_ends_once_the_corridor_stays_clear(clock):
+    ctl = ReflexController(REST)
+    wall = fresh_scan(clock, walls=[wall_ahead(0.4)])
+    assert step(ctl, clock, clip=heading_scores(clock, 0.2), scan=wall).velocity.reason == "arrived"
+    t0 = clock.time_ns()
+    reasons = []
+    while clock.time_ns() - t0 < 1.5e9:  # what blocked it walked away
+        clock.advance(0.1)
+        reasons.append((clock.time_ns() - t0, step(ctl, clock, clip=heading_scores(clock, 0.2)).velocity.reason))
+    resting = [t for t, r in reasons if r == "arrived"]
+    assert resting and max(resting) <= REST.arrive_release_s * 1e9 + 0.1e9
+    assert reasons[-1][1] == "track"
+
+
+def test_a_missing_scan_is_no_arrival(clock):
+    ctl = ReflexController(REST)
+    d = step(ctl, clock, clip=heading_scores(clock, 0.2), scan=None)
+    assert d.velocity.reason == "blocked" and "no fresh scan" in d.note
+
+
+def test_the_stop_distance_follows_speed_latency_and_deceleration():
+    from services.fusion.logic import safe_speed, stop_distance
+
+    assert stop_distance(0.0, 0.75, 0.3, 0.5) == 0.5
+    assert stop_distance(1.0, 0.75, 0.0, 0.0) == pytest.approx(1 / 1.5)  # Fetch: 0.67 m of braking from 1 m/s
+    assert stop_distance(1.0, 0.75, 0.3, 0.5) == pytest.approx(0.5 + 1 / 1.5 + 0.3)
+    assert stop_distance(-0.5, 0.75, 0.3, 0.5) == stop_distance(0.5, 0.75, 0.3, 0.5)
+    for v in (0.05, 0.3, 1.0):  # safe_speed is its inverse
+        assert safe_speed(stop_distance(v, 0.75, 0.3, 0.5), 0.75, 0.3, 0.5) == pytest.approx(v)
+    assert safe_speed(0.5, 0.75, 0.3, 0.5) == 0.0 == safe_speed(0.2, 0.75, 0.3, 0.5)
+    assert stop_distance(1.0, 1.5, 0.3, 0.5) < stop_distance(1.0, 0.75, 0.3, 0.5)  # harder braking: shorter
+    assert stop_distance(1.0, 0.75, 0.6, 0.5) - stop_distance(1.0, 0.75, 0.3, 0.5) == pytest.approx(0.3)
+    p = ControlParams(linear_speed_mps=1.0)
+    assert p.stop_distance_m_now == pytest.approx(stop_distance(1.0, p.brake_decel_mps2, p.loop_latency_ms / 1e3, p.stop_distance_m))
+    assert dataclasses.replace(p, brake="fixed").stop_distance_m_now == p.stop_distance_m
+
+
+def test_the_gate_slows_for_what_lies_within_the_stop_distance(clock):
+    """A wall 1.2 m ahead: nothing at 0.3 m/s (0.65 m to stop); at 1.0 m/s (1.47 m) the robot slows to the speed that
+    could still stop 0.5 m from it, and stops once that is a crawl; the paper's fixed 0.7 m gate sees nothing."""
+    from services.fusion.logic import safe_speed, stop_distance
+
+    wall = fresh_scan(clock, walls=[wall_ahead(1.2)])
+    ahead = dict(clip=heading_scores(clock, 0.0))
+    slow = ReflexController(dataclasses.replace(REST, linear_speed_mps=0.3))
+    assert step(slow, clock, scan=wall, **ahead).velocity.linear_x_mps == pytest.approx(0.3)
+    p = dataclasses.replace(REST, linear_speed_mps=1.0)
+    v = step(ReflexController(p), clock, scan=wall, **ahead).velocity
+    expected = safe_speed(1.2, p.brake_decel_mps2, p.loop_latency_ms / 1e3, p.stop_distance_m)
+    assert v.reason == "track" and v.linear_x_mps == pytest.approx(expected, rel=0.02) and 0.3 < v.linear_x_mps < 1.0
+    assert stop_distance(expected, p.brake_decel_mps2, p.loop_latency_ms / 1e3, p.stop_distance_m) == pytest.approx(1.2)
+    near = fresh_scan(clock, walls=[wall_ahead(p.stop_distance_m + 0.01)])
+    assert step(ReflexController(p), clock, scan=near, **ahead).velocity.reason == "arrived"
+    paper = ReflexController(dataclasses.replace(REST, linear_speed_mps=1.0, brake="fixed", stop_distance_m=0.7, arrive=False))
+    assert step(paper, clock, scan=wall, **ahead).velocity.linear_x_mps == 1.0
+
+
+def test_the_paper_preset_turns_every_project_rule_off():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    fusion.Settings.add_arguments(parser)
+    c = fusion.Settings.from_args(parser.parse_args(["--preset", "paper"]), env={}, env_prefix="REFLEXNAV_FUSION_").control()
+    assert (c.brake, c.stop_distance_m, c.arrive, c.heading_smoothing) == ("fixed", 0.7, False, 0.0)
+    assert (c.n_extract, c.turn_threshold_rad, c.k_turn, c.linear_speed_mps) == (2, 0.6, 0.5, 1.0)
+
+
+def test_the_heading_filter_averages_two_sectors_trading_places_and_follows_the_turn(clock):
+    """+0.71 and -0.65 rad in turn, each outside the 0.6 rad gate: the paper's heading never drives; the filter does."""
+    def alternate(ctl):
+        out = []
+        for k in range(10):
+            clock.advance(0.1)
+            out.append(step(ctl, clock, clip=heading_scores(clock, 0.714 if k % 2 == 0 else -0.648)).velocity)
+        return out
+
+    paper = alternate(ReflexController(REST))
+    assert all(v.linear_x_mps == 0.0 for v in paper)
+    smooth = alternate(ReflexController(dataclasses.replace(REST, heading_smoothing=0.5)))
+    assert smooth[0].heading_rad == pytest.approx(0.714)  # the first heading as it is
+    assert all(abs(v.heading_rad) < 0.6 for v in smooth[1:]) and sum(v.linear_x_mps > 0 for v in smooth) >= 8
+    # A steady heading while the robot turns toward it: the filter follows the turn it commanded.
+    ctl = ReflexController(dataclasses.replace(REST, heading_smoothing=0.5))
+    first = step(ctl, clock, clip=heading_scores(clock, 1.2)).velocity
+    clock.advance(0.1)
+    turned = first.angular_z_radps * 0.1
+    second = step(ctl, clock, clip=heading_scores(clock, 1.2 - turned)).velocity
+    assert second.heading_rad == pytest.approx(1.2 - turned, abs=1e-9)

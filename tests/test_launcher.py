@@ -15,7 +15,7 @@ import msgpack
 import pytest
 
 from common import keys
-from common.messages import MESSAGE_FOR_KEY, Scores, Velocity
+from common.messages import ANSWER_REASONS, MESSAGE_FOR_KEY, Scores, Velocity
 from tests.helpers import LineReader, Proc, client_bus, endpoint, free_port, processes_with, wait_for
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -135,7 +135,7 @@ async def test_an_instruction_flows_from_the_camera_through_both_scorers_to_a_co
             assert got.msg.instruction_id == ins_id and len(got.msg.normalized) == 8
         # Fusion tracks the best sectors; without a laser scan it turns in place (require_scan).
         deadline = time.monotonic() + 30.0
-        while (got := await velocities.next(timeout=5.0)).msg.reason not in ("track", "blocked"):
+        while (got := await velocities.next(timeout=5.0)).msg.reason not in ANSWER_REASONS:
             assert time.monotonic() < deadline, f"fusion still says {got.msg.reason!r}"
         assert got.msg.linear_x_mps == 0.0
 

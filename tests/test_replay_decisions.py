@@ -44,7 +44,7 @@ import pytest
 
 from common.bus import Traffic
 from common.instruction import CurrentInstruction
-from common.messages import Frame, Instruction, Scores, Velocity
+from common.messages import ANSWER_REASONS, Frame, Instruction, Scores, Velocity
 from services.recorder.mcapio import read, summary
 from tests.helpers import LineReader, Proc, endpoint, free_port, reflexnav_cli, router_bus, wait_for
 
@@ -61,11 +61,16 @@ WARM_SEQ = 10**12
 
 
 def decisions(velocities) -> dict[int, tuple[float, float]]:
-    """frame_seq -> (heading_rad, angular_z_radps) of the first command fusion sent for that frame."""
+    """frame_seq -> (heading_rad, angular_z_radps) of the first command fusion sent for that frame.
+
+    A command at rest (``arrived``: the run's laser saw the goal in front, which the replay of frames alone
+    does not carry) turns nothing, so its turn is the method's k·θ, what the replayed frame commands.
+    """
     out: dict[int, tuple[float, float]] = {}
     for v in velocities:
-        if v.reason in ("track", "blocked") and v.frame_seq < WARM_SEQ:
-            out.setdefault(v.frame_seq, (v.heading_rad, v.angular_z_radps))
+        if v.reason in ANSWER_REASONS and v.frame_seq < WARM_SEQ:
+            turn = v.angular_z_radps if v.reason != "arrived" else None
+            out.setdefault(v.frame_seq, (v.heading_rad, turn))
     return out
 
 
@@ -87,7 +92,9 @@ def start(name: str, port: int, *args: str) -> tuple[Proc, LineReader]:
 async def test_replaying_the_camera_into_live_scorers_and_fusion_gives_the_same_headings(tmp_path, tiny_clip):
     clip_args = ("--clip-model", tiny_clip.name, "--clip-model-config", str(tiny_clip.config),
                  "--clip-pretrained", str(tiny_clip.checkpoint), "--threads", "1")  # fmt: skip
-    fusion_args = ("--fusion-mode", "clip")
+    # The method's per-frame heading (no heading filter): its decision is a function of the frame's scores alone,
+    # so a replay must give it again whatever the ticks' timing; the filter's history would not.
+    fusion_args = ("--fusion-mode", "clip", "--heading-smoothing", "0")
     run_port, replay_port = free_port(), free_port()
     out = tmp_path / "run.mcap"
     procs: list[tuple[Proc, LineReader]] = []
@@ -128,7 +135,7 @@ async def test_replaying_the_camera_into_live_scorers_and_fusion_gives_the_same_
             warm = first.image()
             deadline = time.monotonic() + 60.0
             seq = WARM_SEQ
-            while not any(v.reason in ("track", "blocked") and v.frame_seq >= WARM_SEQ for v in await drain(velocity)):
+            while not any(v.reason in ANSWER_REASONS and v.frame_seq >= WARM_SEQ for v in await drain(velocity)):
                 assert time.monotonic() < deadline, "the replay's CLIP and fusion never answered a warm-up frame"
                 bus2.put(bus2.keys.frames_equirect, Frame.from_image(warm, seq=seq, stamp_ns=time.time_ns()))
                 seq += 1
@@ -144,7 +151,7 @@ async def test_replaying_the_camera_into_live_scorers_and_fusion_gives_the_same_
             proc.stop()
     matched = sorted(set(original) & set(again))
     same = [s for s in matched if abs(math.remainder(original[s][0] - again[s][0], math.tau)) <= HEADING_TOL_RAD
-            and abs(original[s][1] - again[s][1]) <= HEADING_TOL_RAD]  # fmt: skip
+            and (None in (original[s][1], again[s][1]) or abs(original[s][1] - again[s][1]) <= HEADING_TOL_RAD)]  # fmt: skip
     headings = collections.Counter(round(original[s][0], 3) for s in matched)
     print(f"frames with a command: {len(original)} recorded, {len(again)} replayed, {len(matched)} in both; "
           f"same heading: {len(same)} ({len(same) / max(len(matched), 1):.1%}); distinct headings: {len(headings)}")  # fmt: skip

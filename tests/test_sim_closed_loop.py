@@ -29,7 +29,7 @@ def test_basic_mode_all_every_task_ends_nearer_without_collision(stand_ins):
         (result,) = system.run(run)
         assert not result.collided, result
         assert result.final_error_m < result.start_error_m - 0.3, result
-        assert result.end in ("stopped", "timeout") and result.path_m > 0.3
+        assert result.end == "arrived" and result.path_m > 0.3  # at rest before its goal (the rest rule)
 
 
 def one_object_scene(tmp_path) -> str:
@@ -55,7 +55,7 @@ def test_detic_only_with_a_single_visible_object_drives_to_it(tmp_path, stand_in
     (result,) = system.run(run)
     assert not result.collided
     assert result.start_error_m > 1.5 and result.final_error_m < 0.5, result
-    assert result.success and result.end == "stopped"
+    assert result.success and result.end == "arrived"
     # the object stands about 130° to the left of the start heading: the path goes up and to the left
     xs, ys = [p[1] for p in result.trajectory], [p[2] for p in result.trajectory]
     assert xs[-1] < -0.8 and ys[-1] > 0.6

@@ -26,6 +26,7 @@ SCHEMA = {
     "collided",
     "time_s",
     "path_m",
+    "end",
 }
 #: In-process and real time may differ by this much in final error on the same experiment (m): the real-time
 #: loops run at their own phases and the stand-ins' delays vary by some 10 ms, so the robot stops a little
@@ -185,12 +186,10 @@ def test_demo_headless_on_the_shipped_scene(tmp_path):
     lines = done.stdout.strip().splitlines()
     assert lines[0].startswith("demo: perception: the simulation stand-ins") and "HF_HUB_OFFLINE" in lines[0]
     last = lines[-1]
-    # Blocked in front of the kitchen the robot may keep turning toward its best direction (rotation stays allowed
-    # while blocked) and so never count as at rest: then the run ends at --time-limit-s, turning in place. Where it
-    # stops depends on the machine's load (the fast, deterministic runs in test_sim_closed_loop judge the method).
-    assert last.startswith("demo: 'Go to the kitchen': stopped at (") or (
-        last.startswith("demo: 'Go to the kitchen': at (") and "m, turning in place, when time ran out" in last
-    ), last
+    # Blocked in front of the kitchen with the kitchen ahead, the robot rests: the step ends arrived (the paper's
+    # law turned in place until the time limit). Where it stops depends on the machine's load (the fast,
+    # deterministic runs in test_controller_closed_loop judge the method).
+    assert last.startswith("demo: 'Go to the kitchen': arrived at ("), last
     assert "m from the target (" in last, last
     assert last.endswith("no collision") and " after " in last
     assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

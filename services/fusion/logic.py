@@ -11,8 +11,10 @@ Exactly the method of the paper (docs/design.md, "The method"):
 * differential drive: v = speed if |θ| < turn_threshold else 0, ω = k_turn·θ;
   omnidirectional: (v_x, v_y) = speed·(cos θ, sin θ), ω = 0;
 * obstacles: if the corridor the robot would sweep in its direction of travel
-  (half-width + margin) holds a laser return closer than ``stop_distance_m``,
-  the linear part is zeroed; rotation stays allowed.
+  (half-width + margin) holds a laser return closer than the stop distance,
+  the linear part is zeroed; rotation stays allowed. The stop distance is
+  this project's (:func:`stop_distance`: from the speed, the deceleration and
+  the loop's latency), or the paper's constant.
 """
 
 from __future__ import annotations
@@ -99,6 +101,31 @@ def top_heading(e: np.ndarray, sector_yaw_rad: np.ndarray, n_extract: int) -> He
     return Heading(theta, (float(b[0]), float(b[1])), tuple(int(i) for i in order))
 
 
+def stop_distance(speed_mps: float, decel_mps2: float, latency_s: float, margin_m: float) -> float:
+    """How far ahead the corridor must be free, from the base centre, to stop in time at ``speed_mps`` (m).
+
+    The braking distance at ``decel_mps2`` (v²/2a), plus what is travelled
+    during the loop's latency from capture to command (v·latency), plus
+    ``margin_m`` (the robot's front and a clearance: the distance kept at
+    standstill). Revised: the paper's gate is a constant, and a fixed 0.7 m
+    collided in 4 of 6 runs at 1.0 m/s.
+    """
+    v = abs(speed_mps)
+    return margin_m + v * v / (2.0 * decel_mps2) + v * latency_s
+
+
+def safe_speed(distance_m: float, decel_mps2: float, latency_s: float, margin_m: float) -> float:
+    """The highest speed whose :func:`stop_distance` fits in ``distance_m`` (0 when it is within the margin).
+
+    The root of v²/(2a) + v·latency = distance − margin: approaching an
+    obstacle, the robot slows so that it could always stop at the margin.
+    """
+    room = distance_m - margin_m
+    if room <= 0.0:
+        return 0.0
+    return decel_mps2 * (-latency_s + math.sqrt(latency_s * latency_s + 2.0 * room / decel_mps2))
+
+
 def diff_drive(theta_rad: float, linear_speed_mps: float, turn_threshold_rad: float, k_turn: float) -> tuple[float, float]:
     """(v, ω) of the paper's differential-drive rule."""
     v = linear_speed_mps if abs(theta_rad) < turn_threshold_rad else 0.0
@@ -163,3 +190,4 @@ def corridor(scan: Scan | None, direction_rad: float, half_width_m: float, stop_
     if nearest < stop_distance_m:
         return Corridor(False, nearest, f"obstacle {nearest:.2f} m ahead in the corridor")
     return Corridor(True, nearest)
+

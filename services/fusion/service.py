@@ -47,6 +47,11 @@ class Settings(_Base):
             "k_turn": 0.5,
             "rate_hz": 10.0,
             "linear_speed_mps": 1.0,
+            # the paper's law exactly: none of the project's rules (docs/design.md, "Where the method differs")
+            "brake": "fixed",
+            "stop_distance_m": 0.7,
+            "arrive": False,
+            "heading_smoothing": 0.0,
         }
     }
 
@@ -59,7 +64,32 @@ class Settings(_Base):
     k_turn: float = setting(0.5, "angular gain: omega = k_turn * heading (paper: 0.5)", min=0.0, max=10.0)
     linear_speed_mps: float = setting(0.3, "forward speed when tracking (paper: 1.0)", min=0.0, max=5.0)
     stale_after_ms: float = setting(1000.0, "scores older than this are ignored", min=1.0, max=60000.0)
-    stop_distance_m: float = setting(0.7, "stop when an obstacle in the corridor is closer than this, from the base centre", min=0.0, max=20.0)
+    stop_distance_m: float = setting(
+        0.5, "the corridor kept free at standstill, from the base centre (brake speed adds the braking distance; "
+        "brake fixed: the whole stop distance, paper 0.7)", min=0.0, max=20.0,
+    )  # fmt: skip
+    brake: str = setting(
+        "speed", "stop distance: speed (v^2/(2 brake_decel) + v * loop_latency + stop_distance_m, v the commanded "
+        "speed, slowing for what lies within it) or fixed (stop_distance_m; paper)", choices=("speed", "fixed"),
+    )  # fmt: skip
+    brake_decel_mps2: float = setting(0.75, "deceleration the stop distance assumes (Fetch: 0.75)", min=0.05, max=20.0)
+    loop_latency_ms: float = setting(300.0, "capture to command latency the stop distance assumes", min=0.0, max=5000.0)
+    min_speed_mps: float = setting(0.05, "brake speed: slowing for an obstacle below this speed is blocked", min=0.001, max=5.0)
+    arrive: bool = setting(True, "rest (zero, reason arrived) when blocked with the goal ahead; paper: off (turns for good)")
+    arrive_release_s: float = setting(1.0, "at rest, drive again once the corridor has stayed clear this long", min=0.0, max=60.0)
+    heading_smoothing: float = setting(
+        0.5, "against dithering at the turn threshold: weight of the past heading in an average that follows "
+        "the robot's turning (0: off, the paper's)", min=0.0, max=0.99,
+    )  # fmt: skip
+    reach: bool = setting(False, "the reachability extension (opt-in, not the paper's): when the heading is blocked, "
+                          "turn to a free direction with evidence and follow it for reach_commit_s")  # fmt: skip
+    reach_m: float = setting(1.5, "reach: how far a direction must be free to be a way around", min=0.1, max=20.0)
+    reach_escape: float = setting(
+        0.25, "reach: a free direction (within 90 deg of the heading) is taken when its e is at least this share of "
+        "the best", min=0.0, max=1.0,
+    )  # fmt: skip
+    reach_commit_s: float = setting(3.0, "reach: how long the way around is followed before the reflex decides again",
+                                    min=0.0, max=30.0)  # fmt: skip
     robot_half_width_m: float = setting(0.3, "half the robot's width (Fetch: 0.3)", min=0.0, max=5.0)
     margin_m: float = setting(0.05, "extra clearance on each side of the corridor", min=0.0, max=5.0)
     require_scan: bool = setting(True, "no linear motion without a fresh scan (turn off only in simulation)")

@@ -172,7 +172,9 @@ def steps_for(scene: Scene, instruction: str | None) -> list[Step]:
 def summary_line(result: StepResult, prefix: str = "demo", rule: EndRule = EndRule()) -> str:
     """The line that ends an instruction; ``rule`` is the one the step was watched by."""
     x, y = result.trajectory[-1][1], result.trajectory[-1][2]
-    if result.end != "timeout":
+    if result.end == "arrived":
+        where = f"arrived at ({x:.2f}, {y:.2f}) m"
+    elif result.end != "timeout":
         where = f"stopped at ({x:.2f}, {y:.2f}) m"
     elif _turning_in_place(result.trajectory, rule):
         where = f"at ({x:.2f}, {y:.2f}) m, turning in place, when time ran out"

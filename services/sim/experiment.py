@@ -169,7 +169,8 @@ class EndRule:
 
 
 class StepWatch:
-    """Follows one step and says when it is over: ``timeout``, ``collision`` or ``stopped``."""
+    """Follows one step and says when it is over: ``timeout``, ``collision``, ``arrived`` (at rest, fusion saying
+    it has arrived) or ``stopped`` (at rest otherwise)."""
 
     def __init__(self, rule: EndRule, begin_s: float) -> None:
         self.rule = rule
@@ -179,11 +180,16 @@ class StepWatch:
         self.end: str = ""
         #: When the step's outcome was decided: the time the robot came to rest, collided, or ran out of time.
         self.end_s: float = begin_s
+        self.last_reason = ""
 
     def engage(self, t: float) -> None:
         """The system answered the instruction (fusion's first command that is neither stale nor idle)."""
         if self.engaged_s is None:
             self.engaged_s = t
+
+    def reason(self, reason: str) -> None:
+        """Fusion's latest decision: a rest that ends with ``arrived`` is told apart from one that ends ``stopped``."""
+        self.last_reason = reason
 
     def update(self, t: float, pose: Sequence[float], collided: bool, collision_s: float | None = None) -> str:
         """Feed the robot's pose (x, y, yaw) at ``t``; returns the end reason once the step is over, else ""."""
@@ -201,7 +207,7 @@ class StepWatch:
         if self.engaged_s is not None:
             since = max(a[0], self.engaged_s)
             if t - since >= r.still_s:
-                self.end, self.end_s = "stopped", since
+                self.end, self.end_s = ("arrived" if self.last_reason == "arrived" else "stopped"), since
                 return self.end
         if t - self.begin_s >= r.max_time_s:
             self.end, self.end_s = "timeout", self.begin_s + r.max_time_s
@@ -226,7 +232,7 @@ class StepResult:
     collided: bool
     time_s: float
     path_m: float
-    #: How it ended: stopped, timeout, collision, or not-run (an earlier step of its run collided).
+    #: How it ended: arrived, stopped, timeout, collision, or not-run (an earlier step of its run collided).
     end: str = ""
     task: int = 0
     target: tuple[float, float] = (0.0, 0.0)
@@ -236,6 +242,7 @@ class StepResult:
 
     JSON_FIELDS = (
         "instruction", "mode", "trial", "step", "start_error_m", "final_error_m", "success", "collided", "time_s", "path_m",
+        "end",
     )  # fmt: skip
 
     def to_json(self) -> dict[str, Any]:

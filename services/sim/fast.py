@@ -35,7 +35,7 @@ import numpy as np
 
 from common.bus import Received
 from common.log import RateLimitedLog
-from common.messages import Instruction, Scores
+from common.messages import ANSWER_REASONS, Instruction, Scores
 from common.scorer import ScorerStats, SectorModel, _scores_message
 from common.sectors import sector_yaws
 from services.base.safety import ZERO, CommandGate
@@ -266,8 +266,9 @@ class FastSystem:
                     clip, detic = self.scorers["clip"].latest, self.scorers["detic"].latest
                     decision = controller.step(now, ins, clip, detic, scan, False)
                     gate.on_command(decision.velocity, mono)
-                    if decision.velocity.reason in ("track", "blocked"):
+                    if decision.velocity.reason in ANSWER_REASONS:
                         watch.engage(t)
+                    watch.reason(decision.velocity.reason)
                 if t >= due["base"] - 1e-9:
                     due["base"] += base_dt
                     out = gate.tick(mono)

@@ -36,7 +36,7 @@ from common.estop import LatchedEStop
 from common.instruction import CurrentInstruction
 from common.keys import SIM_TRUTH, Keys
 from common.launcher import LaunchPlan, RouterUnavailable, router_options
-from common.messages import EStop, Instruction, Scores, SimTruth, Velocity
+from common.messages import ANSWER_REASONS, EStop, Instruction, Scores, SimTruth, Velocity
 from common.service import instance_id
 from common.zconfig import zenoh_config
 from services.sim.experiment import SYSTEM, EndRule, Run, Setup, Step, StepResult, StepWatch, not_run
@@ -316,9 +316,10 @@ class RealtimeSystem:
                 if stamps:
                     first_scores_ns = min(stamps)
             for v in await self._drain(self.velocity):
+                watch.reason(v.msg.reason)
                 if (
                     first_scores_ns is not None
-                    and v.msg.reason in ("track", "blocked")
+                    and v.msg.reason in ANSWER_REASONS
                     and v.msg.stamp_ns >= first_scores_ns
                 ):
                     watch.engage(t)
